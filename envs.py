@@ -179,18 +179,22 @@ class _AttachedPot:
     constraints are switched on. Needs `self.pot` with sites `handle{i}` for robot i.
     """
 
-    EXCLUDED_LINKS = 3  # the end-effector body and its two parents (link7 and link6 on a Panda)
+    # Measured on dual-arm-lift, 500 random-action steps, worst grip-site-to-handle distance:
+    # excluding the hand alone 11.7 mm, hand and parent 5.6 mm with MuJoCo's default constraint
+    # stiffness (solref 0.02 1) and 0.8 mm (mean 0.3 mm) with solref 0.005 1; a third link: no change.
+    EXCLUDED_LINKS = 2  # the end-effector body and its parent (right_hand and link7 on a Panda)
+    SOLREF = "0.005 1"  # constraint time constant 5 ms (MuJoCo's default 20 ms lets the handle drift)
 
     def _attach_handles_in_model(self):
         equality, contact = self.model.equality, self.model.contact
+        parents = {child: parent for parent in self.model.worldbody.iter() for child in parent}
         for i, robot in enumerate(self.robots):
             grip_site = robot.gripper["right"].important_sites["grip_site"]
             handle_site = self.pot.important_sites[f"handle{i}"]
             equality.append(new_element("connect", name=f"attach{i}", site1=grip_site, site2=handle_site,
-                                        active="false", solref="0.005 1"))
+                                        active="false", solref=self.SOLREF))
             body = find_elements(self.model.worldbody, "body", {"name": robot.robot_model.eef_name["right"]},
                                  return_first=True)
-            parents = {child: parent for parent in self.model.worldbody.iter() for child in parent}
             for _ in range(self.EXCLUDED_LINKS):
                 contact.append(new_element("exclude", name=None, body1=self.pot.root_body, body2=body.get("name")))
                 body = parents[body]
@@ -302,6 +306,15 @@ class FourHandlePot(PotWithHandlesObject):
         return attrs
 
 
+def _look_at(pos, target) -> dict:
+    """MJCF camera pose at `pos` looking at `target` (a MuJoCo camera looks along its -z, y up)."""
+    z = np.subtract(pos, target) / np.linalg.norm(np.subtract(pos, target))
+    x = np.cross((0.0, 0.0, 1.0), z)
+    x /= np.linalg.norm(x)
+    quat = T.convert_quat(T.mat2quat(np.column_stack([x, np.cross(z, x), z])), to="wxyz")
+    return {"pos": list(pos), "quat": list(quat)}
+
+
 class FourArmLift(_AttachedPot, ManipulationEnv):
     """Four Pandas around a table, each attached to one handle of a four-handle pot.
 
@@ -337,7 +350,7 @@ class FourArmLift(_AttachedPot, ManipulationEnv):
         arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction,
                            table_offset=self.table_offset)
         arena.set_origin([0, 0, 0])
-        arena.set_camera(camera_name="overview", pos=[1.3, 1.3, 1.9], quat=[0.28, 0.12, 0.36, 0.88])
+        arena.set_camera(camera_name="overview", **_look_at(pos=(1.4, 1.0, 2.2), target=(0.0, 0.0, 0.9)))
         self.pot = FourHandlePot(name="pot", density=self.pot_density)
         self.placement_initializer = UniformRandomSampler(
             name="ObjectSampler", mujoco_objects=self.pot, x_range=[-0.03, 0.03], y_range=[-0.03, 0.03],
@@ -491,3 +504,32 @@ class RobosuiteTask(gym.Env):
 for _task in TASK_IDS:
     if _task not in gym.registry:
         gym.register(id=_task, entry_point="envs:RobosuiteTask", kwargs={"task": _task}, max_episode_steps=HORIZON)
+
+
+def _speed(env, steps: int, blocks: int) -> float:
+    """Median env steps/s over `blocks` runs of `steps` random-action steps (resets not timed)."""
+    import time
+
+    rates, rng = [], np.random.default_rng(0)
+    low, high = env.action_spec if hasattr(env, "action_spec") else (env.action_space.low, env.action_space.high)
+    for _ in range(blocks):
+        env.reset()
+        start = time.perf_counter()
+        for _ in range(steps):
+            env.step(rng.uniform(low, high))
+        rates.append(steps / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
+if __name__ == "__main__":
+    # python envs.py [TASK ...]: each task's speed under random actions, beside stock robosuite's
+    # TwoArmLift (two Pandas with grippers, its default OSC_POSE controller, hard resets).
+    import sys
+
+    tasks = sys.argv[1:] or list(TASK_IDS)
+    print("| task | env steps/s (median of 5 x 200 steps) |\n|---|---|")
+    for task in tasks:
+        print(f"| {task} | {_speed(gym.make(task).unwrapped, 200, 5):.0f} |", flush=True)
+    stock = robosuite.make("TwoArmLift", robots=["Panda", "Panda"], has_renderer=False,
+                           has_offscreen_renderer=False, use_camera_obs=False, control_freq=CONTROL_FREQ)
+    print(f"| robosuite TwoArmLift, stock | {_speed(stock, 200, 5):.0f} |")

@@ -244,3 +244,11 @@ def test_registered_with_gymnasium():
     env = make("four-arm-lift")
     assert env.spec.id == "four-arm-lift" and env.spec.max_episode_steps == envs.HORIZON
     assert set(envs.TASK_IDS) <= set(gym.registry)
+
+
+def test_render_rgb_array():
+    env = make("four-arm-lift", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
+    assert frame.std() > 10  # a scene, not a blank buffer
