@@ -115,6 +115,64 @@ class _FixedJointVelocityComposite(CompositeController):
                 self.part_controllers[part] = controller_factory(part, params["type"], params)
 
 
+class _LeanJointVelocity:
+    """The joint-velocity law of `_JointVelocityController`, for all joint-velocity arms at once.
+
+    robosuite runs each arm's controller through `robot.control` at every physics substep, and
+    the controller's `update()` recomputes the end-effector Jacobians and the joint-space mass
+    matrix there, which the joint-velocity law never reads (~70% of a stock step). This class
+    keeps only what the law needs: per substep, the velocity error from `qvel`, its PID terms
+    and the gravity compensation from `qfrc_bias`, clipped to the actuator range, with the
+    same operations in the same order, so trajectories match robosuite's bit for bit
+    (tests/test_envs.py). State (last error, derivative buffer, integral, saturation) is reset
+    with the episode, as robosuite rebuilds its controllers at every reset.
+    """
+
+    def __init__(self, robots, action_slices):
+        controllers = [r.composite_controller.part_controllers["right"] for r in robots]
+        self.action_index = np.concatenate([np.arange(s.start, s.stop) for s in action_slices])
+        self.qvel = np.concatenate([c.qvel_index for c in controllers])
+        self.ctrl = np.concatenate([r._ref_actuators_indexes_dict["right"] for r in robots])
+        cat = lambda name: np.concatenate([np.broadcast_to(getattr(c, name), c.joint_dim) for c in controllers])
+        self.kp, self.ki, self.kd = cat("kp"), cat("ki"), cat("kd")
+        self.low, self.high = cat("actuator_min"), cat("actuator_max")
+        self.in_low, self.in_high, out_low, out_high = cat("input_min"), cat("input_max"), cat("output_min"), cat("output_max")
+        self.scale = abs(out_high - out_low) / abs(self.in_high - self.in_low)  # Controller.scale_action
+        self.in_mid, self.out_mid = (self.in_high + self.in_low) / 2.0, (out_high + out_low) / 2.0
+        limits = [c.velocity_limits if c.velocity_limits is not None else (-np.inf, np.inf) for c in controllers]
+        self.vel_low = np.concatenate([np.broadcast_to(lim[0], c.joint_dim) for lim, c in zip(limits, controllers)])
+        self.vel_high = np.concatenate([np.broadcast_to(lim[1], c.joint_dim) for lim, c in zip(limits, controllers)])
+        assert all(c.use_torque_compensation for c in controllers), "the lean law always adds gravity compensation"
+        self.robot_starts = np.cumsum([0] + [c.joint_dim for c in controllers[:-1]])
+        self.robot_sizes = np.array([c.joint_dim for c in controllers])
+        self.reset()
+
+    def reset(self):
+        n = len(self.qvel)
+        self.last_err, self.summed_err = np.zeros(n), np.zeros(n)
+        self.derr_buf, self.derr_size, self.derr_ptr = np.zeros((5, n)), 0, 4  # robosuite's RingBuffer(length=5)
+        self.saturated = np.zeros(n, dtype=bool)
+
+    def set_goal(self, action):
+        u = np.clip(action[self.action_index], self.in_low, self.in_high)
+        self.goal_vel = np.clip((u - self.in_mid) * self.scale + self.out_mid, self.vel_low, self.vel_high)
+
+    def apply(self, data):
+        """Writes the arms' torques into `data.ctrl`; call between mj_step1 and mj_step2."""
+        err = self.goal_vel - data.qvel[self.qvel]
+        derr = err - self.last_err
+        self.last_err = err
+        self.derr_ptr = (self.derr_ptr + 1) % 5
+        self.derr_buf[self.derr_ptr] = derr
+        self.derr_size = min(self.derr_size + 1, 5)
+        self.summed_err = np.where(self.saturated, self.summed_err, self.summed_err + err)  # anti-windup
+        torques = self.kp * err + self.ki * self.summed_err + self.kd * np.mean(self.derr_buf[:self.derr_size], axis=0)
+        torques = torques + data.qfrc_bias[self.qvel]
+        clipped = np.clip(torques, self.low, self.high)
+        self.saturated = np.repeat(np.logical_or.reduceat(clipped != torques, self.robot_starts), self.robot_sizes)
+        data.ctrl[self.ctrl] = clipped
+
+
 def _controller_config(part: str) -> dict:
     """A composite controller config: the arm ("right") under the part controller `part`."""
     return {"type": "CLAS_BASIC", "body_parts": {"right": load_part_controller_config(default_controller=part)}}
@@ -412,7 +470,9 @@ class RobosuiteTask(gym.Env):
     every control step in `force_window` (inclusive, counted from 0 after reset) each force
     component is drawn uniformly from [lo, hi] with a random sign and held at the pot's centre of
     mass through all physics substeps of that step. `robots` replaces the robot models (same
-    count). `hard_reset=True` recompiles the model at every reset, as robosuite does by default
+    count). `lean=False` steps through robosuite's own `env.step` (controllers, observables);
+    the default lean step runs the joint-velocity law itself (`_LeanJointVelocity`, same
+    trajectories, ~2-3x faster) and leaves other controllers (the Sawyer's OSC) to robosuite. `hard_reset=True` recompiles the model at every reset, as robosuite does by default
     (0.7-1.4 s); the default soft reset restores the compiled model's initial state and then
     samples the same initial-state distribution. `render_mode="rgb_array"` renders offscreen.
     """
@@ -421,8 +481,8 @@ class RobosuiteTask(gym.Env):
 
     def __init__(self, task: str, force_range: tuple[float, float] | None = None,
                  force_window: tuple[int, int] = FORCE_WINDOW, robots: tuple[str, ...] | None = None,
-                 hard_reset: bool = False, render_mode: str | None = None, camera: str | None = None,
-                 width: int = 256, height: int = 256):
+                 hard_reset: bool | None = None, lean: bool = True, render_mode: str | None = None,
+                 camera: str | None = None, width: int = 256, height: int = 256):
         if task not in _TASKS:
             raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_IDS)}")
         cls, default_robots, controllers = _TASKS[task]
@@ -447,11 +507,13 @@ class RobosuiteTask(gym.Env):
         self.sim_env = cls(
             robots=list(robots), controller_configs=[_controller_config(c) for c in controllers],
             use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render_mode is not None,
-            control_freq=CONTROL_FREQ, horizon=HORIZON, ignore_done=True, hard_reset=hard_reset)
+            control_freq=CONTROL_FREQ, horizon=HORIZON, ignore_done=True,
+            hard_reset=cls is PegInHole if hard_reset is None else hard_reset)
         # One random stream for the whole task: robosuite's samplers hold a reference to this generator.
         self._np_random = self.sim_env.rng
         self._pot = getattr(self.sim_env, "pot_body_id", None)
         self._t = 0
+        self.lean = lean
 
         # Agents' layout: [o_1, ..., o_N, o_c] and [u_1, ..., u_N].
         agents, obs_at, act_at = [], 0, 0
@@ -463,6 +525,13 @@ class RobosuiteTask(gym.Env):
         self.layout = Layout(tuple(agents), slice(obs_at, obs_at + n_shared))
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_at + n_shared,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (act_at,), np.float32)
+
+        # The lean step: robosuite's substep loop (step1, controls, step2) without its bookkeeping.
+        jv = [c == "JOINT_VELOCITY" for c in controllers]
+        robots_acts = list(zip(self.sim_env.robots, [a.act for a in agents]))
+        self._law = _LeanJointVelocity(*zip(*[ra for ra, j in zip(robots_acts, jv) if j])) if any(jv) else None
+        self._other_robots = [ra for ra, j in zip(robots_acts, jv) if not j]
+        self._substeps = int(self.sim_env.control_timestep / self.sim_env.model_timestep)  # as robosuite
 
     def _observe(self) -> np.ndarray:
         data, parts = self.sim_env.sim.data, []
@@ -478,6 +547,8 @@ class RobosuiteTask(gym.Env):
             self._np_random.bit_generator.state = np.random.default_rng(seed).bit_generator.state
             self._np_random_seed = seed
         self.sim_env.reset()
+        if self._law is not None:
+            self._law.reset()
         self._t = 0
         self.sim_env.reward()  # fills reward_terms for the initial state
         return self._observe(), dict(self.sim_env.reward_terms)
@@ -488,9 +559,25 @@ class RobosuiteTask(gym.Env):
             if self.force_range is not None and self.force_window[0] <= self._t <= self.force_window[1]:
                 force = self._np_random.uniform(*self.force_range, 3) * self._np_random.choice([-1.0, 1.0], 3)
             self.sim_env.sim.data.xfrc_applied[self._pot, :3] = force
-        _, reward, _, _ = self.sim_env.step(np.asarray(action, dtype=np.float64))
+        action = np.asarray(action, dtype=np.float64)
+        reward = self._step_lean(action) if self.lean else self.sim_env.step(action)[1]
         self._t += 1
         return self._observe(), float(reward), False, False, dict(self.sim_env.reward_terms)
+
+    def _step_lean(self, action) -> float:
+        env, model, data = self.sim_env, self.sim_env.sim.model._model, self.sim_env.sim.data._data
+        if self._law is not None:
+            self._law.set_goal(action)
+        for substep in range(self._substeps):
+            mujoco.mj_step1(model, data)
+            if self._law is not None:
+                self._law.apply(data)
+            for robot, act in self._other_robots:
+                robot.control(action[act], policy_step=substep == 0)
+            mujoco.mj_step2(model, data)
+        env.timestep += 1
+        env.cur_time += env.control_timestep
+        return env.reward(action)
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -506,30 +593,39 @@ for _task in TASK_IDS:
         gym.register(id=_task, entry_point="envs:RobosuiteTask", kwargs={"task": _task}, max_episode_steps=HORIZON)
 
 
-def _speed(env, steps: int, blocks: int) -> float:
-    """Median env steps/s over `blocks` runs of `steps` random-action steps (resets not timed)."""
+def _speed(step, reset, steps: int = 200, blocks: int = 5) -> float:
+    """Median steps/s of `step()` over `blocks` runs of `steps` steps (the resets not timed)."""
     import time
 
-    rates, rng = [], np.random.default_rng(0)
-    low, high = env.action_spec if hasattr(env, "action_spec") else (env.action_space.low, env.action_space.high)
+    rates = []
     for _ in range(blocks):
-        env.reset()
+        reset()
         start = time.perf_counter()
         for _ in range(steps):
-            env.step(rng.uniform(low, high))
+            step()
         rates.append(steps / (time.perf_counter() - start))
     return float(np.median(rates))
 
 
 if __name__ == "__main__":
-    # python envs.py [TASK ...]: each task's speed under random actions, beside stock robosuite's
-    # TwoArmLift (two Pandas with grippers, its default OSC_POSE controller, hard resets).
+    # python envs.py [TASK ...]: each task's env steps/s under random actions, lean and through
+    # robosuite's step, beside its raw physics (25 mj_step calls per control step, no control)
+    # and stock robosuite's TwoArmLift (two Pandas with grippers, OSC_POSE, hard resets).
     import sys
 
-    tasks = sys.argv[1:] or list(TASK_IDS)
-    print("| task | env steps/s (median of 5 x 200 steps) |\n|---|---|")
-    for task in tasks:
-        print(f"| {task} | {_speed(gym.make(task).unwrapped, 200, 5):.0f} |", flush=True)
+    rng = np.random.default_rng(0)
+    print("| task | lean step | robosuite step | raw physics | lean / robosuite | lean cost / physics cost |")
+    print("|---|---|---|---|---|---|")
+    for task in sys.argv[1:] or TASK_IDS:
+        rates = []
+        for lean in (True, False):
+            env = gym.make(task, lean=lean).unwrapped
+            rates.append(_speed(lambda: env.step(rng.uniform(-1, 1, env.action_space.shape)), env.reset))
+        model, data = env.sim_env.sim.model._model, env.sim_env.sim.data._data
+        physics = _speed(lambda: [mujoco.mj_step(model, data) for _ in range(env._substeps)], env.reset)
+        print(f"| {task} | {rates[0]:.0f} | {rates[1]:.0f} | {physics:.0f} | {rates[0] / rates[1]:.2f}x | "
+              f"{physics / rates[0]:.2f}x |", flush=True)
     stock = robosuite.make("TwoArmLift", robots=["Panda", "Panda"], has_renderer=False,
                            has_offscreen_renderer=False, use_camera_obs=False, control_freq=CONTROL_FREQ)
-    print(f"| robosuite TwoArmLift, stock | {_speed(stock, 200, 5):.0f} |")
+    low, high = stock.action_spec
+    print(f"| robosuite TwoArmLift, stock | | {_speed(lambda: stock.step(rng.uniform(low, high)), stock.reset):.0f} | | | |")

@@ -73,11 +73,28 @@ def test_check_env_layout_and_seeding(task):
 
     actions = np.random.default_rng(0).uniform(-1, 1, (30, env.action_space.shape[0]))
     rollouts = []
-    for _ in range(2):
-        obs, _ = env.reset(seed=123)
-        rollouts.append([obs] + [env.step(a)[0] for a in actions])
+    for instance in (env, env, gym.make(task)):  # twice the same env, then a new one
+        obs, _ = instance.reset(seed=123)
+        rollouts.append([obs] + [instance.step(a)[0] for a in actions])
     np.testing.assert_array_equal(np.array(rollouts[0]), np.array(rollouts[1]))
+    np.testing.assert_array_equal(np.array(rollouts[0]), np.array(rollouts[2]))
     assert not np.array_equal(env.reset(seed=124)[0], rollouts[0][0])
+
+
+@pytest.mark.parametrize("task", envs.TASK_IDS)
+def test_lean_step_reproduces_robosuites_step(task):
+    options = {"force_range": (300.0, 350.0)} if task in LIFT_TASKS else {}
+    trajectories = []
+    for lean in (True, False):
+        env = make(task, lean=lean, **options)
+        env.reset(seed=7)
+        rng, trajectory = np.random.default_rng(7), []
+        for _ in range(120):  # through the disturbance window
+            obs, reward, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+            data = env.unwrapped.sim_env.sim.data
+            trajectory.append(np.concatenate([obs, data.qpos, data.qvel, data.ctrl, [reward]]))
+        trajectories.append(np.array(trajectory))
+    np.testing.assert_array_equal(trajectories[0], trajectories[1])  # bit for bit
 
 
 @pytest.mark.parametrize("task", LIFT_TASKS)
