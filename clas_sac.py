@@ -1,0 +1,869 @@
+"""CLAS: decentralized agents acting in a learned central latent action space, trained with SAC.
+
+"CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action Spaces" (Aljalbout,
+Karl, van der Smagt, L4DC 2023), Method section. A conditional VAE, the latent action model,
+is trained on replay data with the ELBO (paper eq. elbo_posg):
+
+    E_q[log p_theta(u | o, v)] - KL(q_phi(v | o, u) || p_psi(v | o))
+
+with an encoder q_phi that sees every agent's observation and action, one decoder per agent
+(the likelihood factorizes over agents), and a policy-like prior p_psi trained by the same loss.
+Under partial observability (default) the latent is v = [v_1, ..., v_N, v_c]: decoder i is
+p(u_i | o_i, o_c, v_i, v_c), each agent has its own policy pi_i(v_i | o_i), and all agents share
+one central policy pi_c(v_c | o_c); the prior factorizes the same way. Under full observability
+(`--observability full`) v = v_c, one policy pi(v | o) is shared, and decoder i is p(u_i | o, v).
+Every distribution is a tanh-squashed Gaussian.
+
+The first `--warmup-steps` environment steps take uniformly random actions and train only the
+latent action model. Then the policies act in latent space, the decoders map each agent's
+latent action to its robot's action, and SAC trains the policies against a central twin critic
+Q(o, u) on the original actions; the actor loss backpropagates through the decoders ("the
+policy updates also affect the decoder"), and the latent model keeps training on replay data.
+The replay buffer stores the original actions u: latent actions would go stale as the decoders
+change. The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py clas_sac.py`
+shows the method.
+
+    python clas_sac.py --env four-arm-lift --seed 1
+    python clas_sac.py --env dual-arm-lift --observability full
+
+Decentralized execution: each agent i needs only o_i, o_c, its pi_i, a copy of pi_c and its
+decoder. While exploring, the copies of pi_c must draw the same v_c: their noise comes from one
+random stream, a `torch.Generator` seeded alike in every agent (`SharedNoise`); with the mean
+action they agree anyway. This script simulates the agents in one process and draws v_c once.
+
+Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first episode
+end after every `--save-interval` steps and at the end, holding every module (policies, critics
+and targets, encoder, decoders, prior), every optimizer, the temperatures, the counters, the
+RNG states (with the shared-noise stream) and, with `--save-buffer`, the replay buffer.
+"""
+
+import os
+import random
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from typing import Literal, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs  # registers the project's tasks (envs.TASK_IDS) as gymnasium ids
+
+ALGORITHM = "clas_sac"
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.use_deterministic_algorithms(True)`: same seed and flags, same numbers (on CPU)"""
+    cuda: bool = True
+    """if toggled, cuda will be enabled by default"""
+    torch_threads: int = 1
+    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
+    wandb_project_name: str = "clas"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    runs_dir: str = "runs"
+    """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
+    save_model: bool = False
+    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    save_interval: int = 100_000
+    """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
+    save_buffer: bool = False
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    resume: str | None = None
+    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+
+    # Algorithm specific arguments
+    env: str = "dual-arm-peg-in-hole"
+    """the task: one of envs.TASK_IDS (a multi-agent task: its layout gives o_i, o_c and u_i)"""
+    max_episode_steps: int | None = None
+    """override the task's time limit (None: the task's own, 500 steps for the project's tasks); for quick tests"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of the experiment"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size (Haarnoja et al. 2018, Table 1: 1e6)"""
+    gamma: float = 0.99
+    """the discount factor gamma (Haarnoja et al. 2018, Table 1)"""
+    tau: float = 0.005
+    """target smoothing coefficient (Haarnoja et al. 2018, Table 1)"""
+    batch_size: int = 256
+    """the batch size of samples from the replay memory (Haarnoja et al. 2018, Table 1)"""
+    warmup_steps: int = 100_000
+    """uniformly random actions for this many steps, training only the latent action model (the paper: 100k)"""
+    policy_lr: float = 3e-4
+    """the learning rate of the policy network optimizer (Haarnoja et al. 2018, Table 1)"""
+    q_lr: float = 3e-4
+    """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed, then that many updates at once: CleanRL's default)"""
+    target_network_frequency: int = 1
+    """the frequency of updates for the target networks (Haarnoja et al. 2018, Table 1)"""
+    alpha: float = 0.2
+    """entropy regularization coefficient (used only without --autotune)"""
+    autotune: bool = True
+    """automatic tuning of the entropy coefficients, one per policy, target entropy -dim(v_k) (Haarnoja et al. 2018, Sec. 5)"""
+    hidden_dim: int = 256
+    """units in each of the two hidden layers of policies, critics and prior (the paper: two hidden layers)"""
+    eval_frequency: int = 10_000
+    """evaluate the mean action every this many steps (0: never)"""
+    eval_episodes: int = 10
+    """episodes per evaluation (the paper: 10)"""
+
+    # CLAS: the latent action model
+    observability: Literal["partial", "full"] = "partial"
+    """partial: v = [v_1..v_N, v_c], pi_i(v_i | o_i) and a shared pi_c(v_c | o_c); full: v = v_c, one pi(v | o)"""
+    latent_agent_dim: int | None = None
+    """size of each agent's latent v_i (partial only); None: that agent's action size, so the decoders can reproduce the warm-up's uniform actions"""
+    latent_shared_dim: int | None = None
+    """size of the central latent v_c; None: 6 under partial observability (the paper's example: a wrench on the object), the joint action size under full"""
+    model_hidden_dim: int = 256
+    """units in each of the three hidden layers of encoder and decoders (the paper: three hidden layers)"""
+    model_lr: float = 3e-4
+    """the learning rate of the latent action model (encoder, decoders, prior)"""
+    kl_weight: float = 1.0
+    """weight of the KL term of the ELBO (1: the paper's ELBO)"""
+    mask_shared_latent: bool = False
+    """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
+    save_latents: bool = False
+    """write the first evaluation episode's observations, latent and decoded actions to `{run_dir}/latents/step_{N}.npz`"""
+
+
+# Flags that may differ between a run and its resumption: they do not change the numbers.
+RESUME_MAY_CHANGE = {
+    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
+    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
+    "total_timesteps", "save_latents",
+}
+
+
+def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_steps=None):
+    """One environment (not a thunk: there is no vector env), with episode statistics.
+
+    With `capture_video` the env renders rgb_array frames and is wrapped (outermost) in
+    RecordVideo, which `evaluate` starts and stops; if rendering or moviepy is unavailable,
+    it warns once and returns the env without video rather than failing mid-run.
+    """
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    if capture_video:
+        env = None
+        try:
+            env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, render_mode="rgb_array", **kwargs))
+            env.reset(seed=seed)
+            frame = env.render()  # fail now, not at the first evaluation
+            if not isinstance(frame, np.ndarray):
+                raise RuntimeError(f"render() returned {type(frame).__name__}, not an rgb_array frame")
+            env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: False)
+            env.action_space.seed(seed)
+            return env
+        except Exception as error:
+            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            if env is not None:
+                env.close()
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
+    env.action_space.seed(seed)
+    return env
+
+
+def episode_seed(seed, stream, episode):
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval, episode index)."""
+    return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
+
+
+# ALGO LOGIC: initialize agent here:
+class SoftQNetwork(nn.Module):
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        obs_dim = int(np.prod(env.observation_space.shape))
+        act_dim = int(np.prod(env.action_space.shape))
+        self.fc1 = nn.Linear(obs_dim + act_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, 1)
+
+    def forward(self, x, a):
+        x = torch.cat([x, a], 1)
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        return self.fc3(x)
+
+
+LOG_STD_MAX = 2
+LOG_STD_MIN = -5
+
+
+class Actor(nn.Module):
+    """One latent policy pi_k(v_k | o_k): a tanh-Gaussian over (-1, 1)^dim(v_k), the latent's range."""
+
+    def __init__(self, obs_dim, latent_dim, hidden_dim=256):
+        super().__init__()
+        self.fc1 = nn.Linear(obs_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc_mean = nn.Linear(hidden_dim, latent_dim)
+        self.fc_logstd = nn.Linear(hidden_dim, latent_dim)
+
+    def forward(self, x):
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        mean = self.fc_mean(x)
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # soft clamp (SpinUp, D. Yarats)
+        return mean, log_std
+
+    def get_action(self, x, generator=None):
+        """(sampled latent action, its log-probability, mean latent action); the sample is reparameterised.
+        `generator`: the random stream of the noise (SharedNoise for pi_c), torch's global one if None."""
+        mean, log_std = self(x)
+        std = log_std.exp()
+        x_t = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)  # reparameterization
+        y_t = torch.tanh(x_t)
+        # change of variables through tanh (Haarnoja et al. 2018, Appendix C)
+        log_prob = torch.distributions.Normal(mean, std).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
+        log_prob = log_prob.sum(1, keepdim=True)
+        return y_t, log_prob, torch.tanh(mean)
+
+
+class Policy(nn.Module):
+    """The agents' latent policies, one Actor per latent part (paper fig. policygm).
+
+    Partial observability: pi_i(v_i | o_i) for each agent i, then the central pi_c(v_c | o_c);
+    full observability: one pi(v | o). `get_action` returns the latent actions concatenated in
+    the latent's order and one log-probability per policy, (batch, n_policies).
+    """
+
+    def __init__(self, latent, hidden_dim=256):
+        super().__init__()
+        self.latent = latent
+        self.actors = nn.ModuleList(Actor(len(obs), size, hidden_dim) for obs, size in zip(latent.policy_obs, latent.policy_sizes))
+
+    def get_action(self, obs, shared_noise=None):
+        """`shared_noise`: the generator all agents' copies of pi_c draw from while acting (SharedNoise)."""
+        samples, log_probs, means = [], [], []
+        for k, (actor, index) in enumerate(zip(self.actors, self.latent.policy_obs)):
+            generator = shared_noise if k == self.latent.shared_policy else None
+            v, log_prob, mean = actor.get_action(obs[:, index], generator)
+            samples.append(v)
+            log_probs.append(log_prob)
+            means.append(mean)
+        return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
+
+
+class SharedNoise:
+    """The random stream every agent's copy of pi_c samples from while exploring: a generator seeded
+    alike in all agents, so that their draws of v_c agree without communication."""
+
+    def __init__(self, seed, device="cpu"):
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(seed)
+
+
+# CLAS: the latent action model (paper Method, "Central Latent Action Spaces")
+ATANH_EPS = 1e-4  # actions are clamped to |u| <= 1 - eps before atanh: a uniform action can be exactly +-1
+
+
+def mlp(in_dim, out_dim, hidden_dim, hidden_layers):
+    layers, dim = [], in_dim
+    for _ in range(hidden_layers):
+        layers += [nn.Linear(dim, hidden_dim), nn.ReLU()]
+        dim = hidden_dim
+    return nn.Sequential(*layers, nn.Linear(dim, out_dim))
+
+
+class GaussianMLP(nn.Module):
+    """An MLP giving the pre-tanh mean and log-std of a tanh-Gaussian (log-std soft-clamped like Actor's)."""
+
+    def __init__(self, in_dim, out_dim, hidden_dim, hidden_layers):
+        super().__init__()
+        self.net = mlp(in_dim, 2 * out_dim, hidden_dim, hidden_layers)
+
+    def forward(self, x):
+        mean, log_std = self.net(x).chunk(2, dim=-1)
+        return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+
+
+def tanh_gaussian_log_prob(y, mean, log_std):
+    """log density of y = tanh(x), x ~ N(mean, std), summed over the last dimension."""
+    y = y.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS)
+    x = torch.atanh(y)
+    return (torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(1 - y.pow(2))).sum(-1)
+
+
+def gaussian_kl(mean_q, log_std_q, mean_p, log_std_p):
+    """KL(N(mean_q, std_q) || N(mean_p, std_p)) in closed form, summed over the last dimension. It is
+    also the KL between the two tanh-Gaussians: KL is invariant under the same bijection of both."""
+    var_q, var_p = (2 * log_std_q).exp(), (2 * log_std_p).exp()
+    return (log_std_p - log_std_q + (var_q + (mean_q - mean_p).pow(2)) / (2 * var_p) - 0.5).sum(-1)
+
+
+class LatentLayout:
+    """Which observation entries and latent entries each policy, prior factor and decoder reads.
+
+    Latent order: [v_1, ..., v_N, v_c] (partial) or [v_c] (full). Built from the task's layout
+    (envs.Layout), so nothing here knows a task's dimensions.
+    """
+
+    def __init__(self, layout, observability, latent_agent_dim=None, latent_shared_dim=None):
+        obs_i = [torch.arange(a.obs.start, a.obs.stop) for a in layout.agents]
+        obs_c = torch.arange(layout.shared_obs.start, layout.shared_obs.stop)
+        obs_all = torch.arange(0, layout.shared_obs.stop)
+        self.act_slices = [a.act for a in layout.agents]
+        act_sizes = [a.act.stop - a.act.start for a in layout.agents]
+        if observability == "partial":
+            agent_sizes = [latent_agent_dim or size for size in act_sizes]
+            shared_size = latent_shared_dim or 6
+            self.policy_obs = obs_i + [obs_c]  # pi_i(v_i | o_i), then pi_c(v_c | o_c); the prior likewise
+            self.policy_sizes = agent_sizes + [shared_size]
+            starts = np.cumsum([0] + self.policy_sizes)
+            lat_c = torch.arange(starts[-2], starts[-1])
+            self.decoder_obs = [torch.cat([o, obs_c]) for o in obs_i]  # decoder i: (o_i, o_c, v_i, v_c)
+            self.decoder_latent = [torch.cat([torch.arange(starts[i], starts[i + 1]), lat_c]) for i in range(len(obs_i))]
+        else:
+            shared_size = latent_shared_dim or sum(act_sizes)
+            self.policy_obs, self.policy_sizes = [obs_all], [shared_size]  # pi(v | o)
+            self.decoder_obs = [obs_all] * len(obs_i)  # decoder i: (o, v)
+            self.decoder_latent = [torch.arange(shared_size)] * len(obs_i)
+            lat_c = torch.arange(shared_size)
+        self.shared_policy = len(self.policy_sizes) - 1  # index of pi_c among the policies
+        self.shared_latent = lat_c  # v_c's entries of v, zeroed by --mask-shared-latent
+        self.latent_dim = sum(self.policy_sizes)
+
+
+class LatentActionModel(nn.Module):
+    """Conditional VAE over the joint action u given the observation o (paper eq. elbo_posg).
+
+    encoder q_phi(v | o, u): all observations and all actions, three hidden layers;
+    decoders p_theta_i(u_i | ...): one per agent, inputs as LatentLayout, three hidden layers;
+    prior p_psi(v | o): one factor per policy, on that policy's observation, two hidden layers.
+    """
+
+    def __init__(self, latent, obs_dim, act_dim, hidden_dim=256, prior_hidden_dim=256):
+        super().__init__()
+        self.latent = latent
+        self.encoder = GaussianMLP(obs_dim + act_dim, latent.latent_dim, hidden_dim, 3)
+        self.decoders = nn.ModuleList(
+            GaussianMLP(len(o) + len(v), s.stop - s.start, hidden_dim, 3)
+            for o, v, s in zip(latent.decoder_obs, latent.decoder_latent, latent.act_slices)
+        )
+        self.priors = nn.ModuleList(
+            GaussianMLP(len(o), size, prior_hidden_dim, 2) for o, size in zip(latent.policy_obs, latent.policy_sizes)
+        )
+
+    def decode(self, obs, v):
+        """Pre-tanh mean and log-std of the joint action u, agents' parts in action order."""
+        parts = [decoder(torch.cat([obs[:, o], v[:, lat]], 1))
+                 for decoder, o, lat in zip(self.decoders, self.latent.decoder_obs, self.latent.decoder_latent)]
+        return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+
+    def decode_mean(self, obs, v):
+        """The action executed for latent action v: each decoder's mean action."""
+        return torch.tanh(self.decode(obs, v)[0])
+
+    def prior(self, obs):
+        parts = [prior(obs[:, o]) for prior, o in zip(self.priors, self.latent.policy_obs)]
+        return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+
+    def elbo_terms(self, obs, actions):
+        """Per sample: reconstruction log-likelihood E_q[log p(u | o, v)] (one reparameterised sample),
+        KL(q(v | o, u) || p(v | o)) in closed form, and the decoded mean action."""
+        mean_q, log_std_q = self.encoder(torch.cat([obs, actions], 1))
+        v = torch.tanh(mean_q + log_std_q.exp() * torch.randn_like(mean_q))
+        mean_u, log_std_u = self.decode(obs, v)
+        reconstruction = tanh_gaussian_log_prob(actions, mean_u, log_std_u)
+        kl = gaussian_kl(mean_q, log_std_q, *self.prior(obs))
+        return reconstruction, kl, torch.tanh(mean_u)
+
+
+class ReplayBufferSamples(NamedTuple):
+    observations: torch.Tensor
+    actions: torch.Tensor
+    next_observations: torch.Tensor
+    terminations: torch.Tensor
+    rewards: torch.Tensor
+
+
+class ReplayBuffer:
+    """FIFO of transitions, kept as tensors on `device` so that sampling copies nothing from the host."""
+
+    def __init__(self, buffer_size, obs_dim, act_dim, device):
+        self.buffer_size, self.device = buffer_size, device
+        self.observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
+        self.next_observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
+        self.actions = torch.zeros((buffer_size, act_dim), dtype=torch.float32, device=device)
+        self.rewards = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
+        # 1 only for a true terminal state; a time-limit truncation stores 0 and is bootstrapped through
+        self.terminations = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
+        self.pos, self.full = 0, False
+
+    @property
+    def size(self):
+        return self.buffer_size if self.full else self.pos
+
+    def add(self, obs, next_obs, action, reward, termination):
+        self.observations[self.pos] = torch.as_tensor(obs, dtype=torch.float32)
+        self.next_observations[self.pos] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.actions[self.pos] = torch.as_tensor(action, dtype=torch.float32)
+        self.rewards[self.pos] = float(reward)
+        self.terminations[self.pos] = float(termination)
+        self.pos = (self.pos + 1) % self.buffer_size
+        self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size):
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device)  # with replacement, as SB3/CleanRL
+        return ReplayBufferSamples(
+            self.observations[idx], self.actions[idx], self.next_observations[idx], self.terminations[idx], self.rewards[idx]
+        )
+
+    def state_dict(self):
+        n = self.size
+        return {
+            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+        }
+
+    def load_state_dict(self, state):
+        n = state["observations"].shape[0]
+        for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
+            getattr(self, name)[:n] = state[name].to(self.device)
+        self.pos, self.full = state["pos"], state["full"]
+
+
+def act(policy, model, obs, mask_shared_latent=False, shared_noise=None, deterministic=False):
+    """Latent actions of all agents and their decoded joint action u, for a batch of observations.
+    With `mask_shared_latent`, v_c is replaced by zeros before decoding (the paper's ablation)."""
+    v, _, v_mean = policy.get_action(obs, shared_noise)
+    v = v_mean if deterministic else v
+    if mask_shared_latent:
+        v = v.clone()
+        v[:, model.latent.shared_latent] = 0.0
+    return v, model.decode_mean(obs, v)
+
+
+def evaluate(policy, model, env, num_episodes, seed, device, mask_shared_latent=False, video_name=None, record=False):
+    """Mean return of the mean latent action over `num_episodes` seeded episodes, and the success rate
+    (mean of info["success"] at each episode's last step; None if the env does not report it).
+    The same episode seeds are used at every evaluation, so the curve compares like with like.
+    With `record`, also the first episode's arrays: observations, latent actions, actions, rewards."""
+    returns, successes, trace = [], [], None
+    for episode in range(num_episodes):
+        obs, info = env.reset(seed=episode_seed(seed, 1, episode))
+        recording = video_name is not None and episode == 0 and isinstance(env, gym.wrappers.RecordVideo)
+        if recording:
+            env.start_recording(video_name)
+        steps = {"obs": [], "latent": [], "action": [], "reward": []}
+        episodic_return, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
+                v, action = act(policy, model, obs_t, mask_shared_latent, deterministic=True)
+            next_obs, reward, terminated, truncated, info = env.step(action[0].cpu().numpy())
+            if record and episode == 0:
+                for key, value in zip(steps, (obs, v[0].cpu().numpy(), action[0].cpu().numpy(), reward)):
+                    steps[key].append(value)
+            obs = next_obs
+            episodic_return += float(reward)
+            done = terminated or truncated
+        if recording:
+            env.stop_recording()
+        if record and episode == 0:
+            trace = {key: np.array(value) for key, value in steps.items()}
+        returns.append(episodic_return)
+        if "success" in info:
+            successes.append(float(info["success"]))
+    result = float(np.mean(returns)), (float(np.mean(successes)) if successes else None)
+    return (*result, trace) if record else result
+
+
+def check_args(args):
+    """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
+    if args.env not in envs.TASK_IDS:  # CLAS needs the agents' layout (o_i, o_c, u_i) of a project task
+        raise ValueError(
+            f"--env {args.env!r} has no multi-agent layout: CLAS needs one of the project's tasks {', '.join(envs.TASK_IDS)}"
+        )
+    if args.total_timesteps <= 0:
+        raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
+    if not 0 <= args.warmup_steps < args.total_timesteps:
+        raise ValueError(
+            f"--warmup-steps must be in [0, --total-timesteps={args.total_timesteps}), got {args.warmup_steps}: "
+            "otherwise the policies would never be trained"
+        )
+    if args.batch_size <= 0:
+        raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
+    if args.buffer_size < args.batch_size:
+        raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
+    for name in ("policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
+                 "model_hidden_dim", "latent_agent_dim", "latent_shared_dim"):
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.eval_frequency < 0:
+        raise ValueError(f"--eval-frequency must be >= 0 (0: no evaluation), got {args.eval_frequency}")
+    if args.max_episode_steps is not None and args.max_episode_steps <= 0:
+        raise ValueError(f"--max-episode-steps must be positive, got {args.max_episode_steps}")
+    if not (0.0 <= args.gamma <= 1.0 and 0.0 < args.tau <= 1.0):
+        raise ValueError(f"need 0 <= --gamma <= 1 and 0 < --tau <= 1, got gamma={args.gamma}, tau={args.tau}")
+    if args.save_buffer and not args.save_model:
+        raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
+    if args.observability == "full" and args.latent_agent_dim is not None:
+        raise ValueError(f"--latent-agent-dim={args.latent_agent_dim} sizes v_i, which exists only with --observability partial")
+    if args.kl_weight < 0 or args.model_lr <= 0:
+        raise ValueError(f"need --kl-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.model_lr}")
+
+
+def save_checkpoint(path, checkpoint):
+    """Write atomically (temporary file, then rename): a run killed while saving leaves no corrupt checkpoint."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    torch.save(checkpoint, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path, env_id=None, device="cpu"):
+    """Load a sac_single checkpoint with `weights_only=True`; ValueError if it is not one, or is for another task."""
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:
+        raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
+    if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
+        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+    if checkpoint["algorithm"] != ALGORITHM:
+        raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
+    if checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path!r} has format {checkpoint.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    if env_id is not None and checkpoint["env_id"] != env_id:
+        raise ValueError(f"checkpoint {path!r} is for env {checkpoint['env_id']!r}, expected {env_id!r}")
+    return checkpoint
+
+
+def get_rng_state(env, shared_noise):
+    """Every RNG the training draws from, as tensors, lists and ints (loadable with weights_only=True)."""
+    np_state = np.random.get_state()
+    return {
+        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "env": env.unwrapped.np_random.bit_generator.state,
+        "action_space": env.action_space.np_random.bit_generator.state,
+        "shared_noise": shared_noise.generator.get_state(),
+    }
+
+
+def set_rng_state(state, env, shared_noise):
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, np.array(keys, dtype=np.uint32), *rest))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    env.unwrapped.np_random.bit_generator.state = state["env"]
+    env.action_space.np_random.bit_generator.state = state["action_space"]
+    shared_noise.generator.set_state(state["shared_noise"])
+
+
+def main(args: Args) -> str:
+    """Train; return the run directory. Every check that can fail runs before that directory exists."""
+    check_args(args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint = load_checkpoint(args.resume, args.env)
+        changed = {
+            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+        }
+        if changed:
+            raise ValueError(
+                f"--resume {args.resume}: flags differ from the checkpoint's run (name: checkpoint, now): {changed}"
+            )
+        if args.total_timesteps <= checkpoint["global_step"]:
+            raise ValueError(
+                f"--total-timesteps={args.total_timesteps} must exceed the checkpoint's step {checkpoint['global_step']}"
+            )
+    if args.track:
+        try:
+            import wandb
+        except ImportError as error:
+            raise ImportError("--track logs to Weights & Biases, which is not installed: pip install wandb") from error
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS, must precede CUDA's init
+        torch.backends.cudnn.deterministic = True
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
+    env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)
+    if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
+        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+
+    # CLAS: latent layout, policies, latent action model; central critics on the original actions
+    latent = LatentLayout(env.unwrapped.layout, args.observability, args.latent_agent_dim, args.latent_shared_dim)
+    obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    policy = Policy(latent, args.hidden_dim).to(device)
+    model = LatentActionModel(latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim).to(device)
+    shared_noise = SharedNoise(args.seed, device)
+    qf1 = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf2 = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf1_target = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf2_target = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method)
+    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoders.parameters()), lr=args.policy_lr)
+    model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr)
+
+    # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per latent policy:
+    # keep each policy's entropy near -dim(v_k)
+    if args.autotune:
+        target_entropy = -torch.tensor(latent.policy_sizes, dtype=torch.float32, device=device)
+        log_alpha = torch.zeros(len(latent.policy_sizes), requires_grad=True, device=device)
+        alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+    else:
+        alpha = torch.full((len(latent.policy_sizes),), args.alpha, device=device)
+
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # stores u, not v: latent actions would go stale
+
+    global_step, episode = 0, 0  # environment steps taken; index of the current training episode
+    if checkpoint is not None:
+        for name, module in [("policy", policy), ("model", model), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target),
+                             ("qf2_target", qf2_target), ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer),
+                             ("model_optimizer", model_optimizer)]:
+            module.load_state_dict(checkpoint[name])
+        if args.autotune:
+            with torch.no_grad():
+                log_alpha.copy_(checkpoint["log_alpha"])
+            a_optimizer.load_state_dict(checkpoint["a_optimizer"])
+            alpha = log_alpha.exp().detach()
+        global_step, episode = checkpoint["global_step"], checkpoint["episode"]
+        if checkpoint["buffer"] is not None:
+            rb.load_state_dict(checkpoint["buffer"])
+        else:
+            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+        if not checkpoint["episode_boundary"]:
+            warnings.warn(f"{args.resume} was taken mid-episode: that episode restarts, not an exact resume")
+        run_name = checkpoint["run_name"]
+    else:
+        run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    # From here on the run directory exists; INCOMPLETE marks it until the run finishes.
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "INCOMPLETE"), "w") as f:
+        f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+            config=vars(args), name=run_name, save_code=True,
+        )
+    # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+    eval_env = None
+    if args.eval_frequency > 0:
+        eval_env = make_env(args.env, args.seed, args.capture_video, os.path.join(run_dir, "videos"), args.max_episode_steps)
+
+    # TRY NOT TO MODIFY: start the game
+    obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
+    if checkpoint is not None:
+        set_rng_state(checkpoint["rng"], env, shared_noise)  # last: everything above drew from freshly seeded RNGs
+    next_save = (global_step // args.save_interval + 1) * args.save_interval
+    start_step, start_time, last_return = global_step, time.time(), float("nan")
+    progress = tqdm(total=args.total_timesteps, initial=global_step, desc=run_name, dynamic_ncols=True)
+    for global_step in range(global_step + 1, args.total_timesteps + 1):  # global_step counts this step too
+        # ALGO LOGIC: put action logic here
+        if global_step <= args.warmup_steps:  # warm-up: uniform actions, the latent model learns from them
+            action = env.action_space.sample()
+        else:  # sample v from the latent policies (v_c from the agents' shared stream), decode it to u
+            with torch.no_grad():
+                _, action = act(policy, model, torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0),
+                                shared_noise=shared_noise.generator)
+            action = action[0].cpu().numpy()
+
+        # TRY NOT TO MODIFY: execute the game and log data.
+        next_obs, reward, termination, truncation, info = env.step(action)
+
+        # A plain env: on truncation `next_obs` is the true last observation, and we reset below
+        # ourselves, so no transition pairs a final observation with a reset one. (gymnasium 1.x's
+        # SyncVectorEnv, CleanRL's choice, autoresets in NEXT_STEP mode: the step after a done
+        # returns the reset observation, and that transition would have to be skipped.)
+        # Only `termination` stops the bootstrap: a time limit is not a terminal state.
+        rb.add(obs, next_obs, action, reward, termination)
+
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
+        obs = next_obs
+
+        episode_ended = termination or truncation
+        if episode_ended:
+            last_return = float(info["episode"]["r"])
+            writer.add_scalar("charts/episodic_return", last_return, global_step)
+            writer.add_scalar("charts/episodic_length", int(info["episode"]["l"]), global_step)
+            episode += 1
+            obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))  # seeded: reproducible after a resume
+
+        # ALGO LOGIC: training. The latent action model trains at every step, warm-up included.
+        if rb.size >= args.batch_size:
+            data = rb.sample(args.batch_size)
+            # ELBO, paper eq. (elbo_posg): E_q[log p(u | o, v)] - KL(q(v | o, u) || p(v | o))
+            reconstruction, kl, decoded = model.elbo_terms(data.observations, data.actions)
+            model_loss = -(reconstruction - args.kl_weight * kl).mean()
+
+            model_optimizer.zero_grad()
+            model_loss.backward()
+            model_optimizer.step()
+
+            if global_step % 100 == 0:  # .item() waits for the device: only here
+                writer.add_scalar("losses/elbo", (reconstruction - kl).mean().item(), global_step)
+                writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), global_step)  # negative log-likelihood
+                writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), global_step)
+                writer.add_scalar("losses/kl", kl.mean().item(), global_step)
+
+        # SAC in latent space, after the warm-up. `rb.size`: after a resume without the buffer, refill first.
+        if global_step > args.warmup_steps and rb.size >= args.batch_size:
+            with torch.no_grad():
+                next_latents, next_log_pis, _ = policy.get_action(data.next_observations)
+                next_state_actions = model.decode_mean(data.next_observations, next_latents)
+                qf1_next_target = qf1_target(data.next_observations, next_state_actions)
+                qf2_next_target = qf2_target(data.next_observations, next_state_actions)
+                # soft value of the next state: the entropy of every latent policy, each with its temperature
+                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - (alpha * next_log_pis).sum(1, keepdim=True)
+                # soft Bellman backup (Haarnoja et al. 2018, eq. 3)
+                next_q_value = data.rewards.flatten() + (1 - data.terminations.flatten()) * args.gamma * min_qf_next_target.view(-1)
+
+            qf1_a_values = qf1(data.observations, data.actions).view(-1)
+            qf2_a_values = qf2(data.observations, data.actions).view(-1)
+            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+            qf_loss = qf1_loss + qf2_loss
+
+            # optimize the model
+            q_optimizer.zero_grad()
+            qf_loss.backward()
+            q_optimizer.step()
+
+            if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+                for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
+                    latents, log_pis, _ = policy.get_action(data.observations)
+                    pi = model.decode_mean(data.observations, latents)  # differentiable: the decoders learn too
+                    qf1_pi = qf1(data.observations, pi)
+                    qf2_pi = qf2(data.observations, pi)
+                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+                    # policy loss: E[sum_k alpha_k * log pi_k(v_k|o_k) - Q(o, decode(o, v))] (Haarnoja et al. 2018, eq. 7)
+                    actor_loss = ((alpha * log_pis).sum(1, keepdim=True) - min_qf_pi).mean()
+
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    actor_optimizer.step()
+
+                    if args.autotune:
+                        with torch.no_grad():
+                            _, log_pis, _ = policy.get_action(data.observations)
+                        # temperature loss (Haarnoja et al. 2018, eq. 18), one per policy
+                        alpha_loss = (-log_alpha.exp() * (log_pis + target_entropy)).mean(0).sum()
+
+                        a_optimizer.zero_grad()
+                        alpha_loss.backward()
+                        a_optimizer.step()
+                        alpha = log_alpha.exp().detach()
+
+            # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
+            if global_step % args.target_network_frequency == 0:
+                with torch.no_grad():
+                    for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                        target_param.lerp_(param, args.tau)
+                    for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
+                        target_param.lerp_(param, args.tau)
+
+            if global_step % 100 == 0:  # .item() waits for the device: only here
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
+                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)  # mean of the two, as CleanRL
+                writer.add_scalar("losses/alpha", alpha.mean().item(), global_step)  # mean over the policies
+                writer.add_scalar("losses/alpha_shared", alpha[latent.shared_policy].item(), global_step)  # pi_c's
+                if global_step % args.policy_frequency == 0:  # the actor was updated at this very step
+                    writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+                    if args.autotune:
+                        writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
+        if global_step % 100 == 0:
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/SPS", sps, global_step)
+            progress.set_postfix(SPS=sps, episodic_return=f"{last_return:.1f}", refresh=False)
+
+        if eval_env is not None and global_step % args.eval_frequency == 0:
+            eval_return, success_rate, trace = evaluate(
+                policy, model, eval_env, args.eval_episodes, args.seed, device, args.mask_shared_latent,
+                video_name=f"eval-step-{global_step}", record=True,
+            )
+            writer.add_scalar("eval/episodic_return", eval_return, global_step)
+            if success_rate is not None:
+                writer.add_scalar("eval/success_rate", success_rate, global_step)
+            if args.save_latents:
+                os.makedirs(os.path.join(run_dir, "latents"), exist_ok=True)
+                np.savez(os.path.join(run_dir, "latents", f"step_{global_step}.npz"), **trace)
+
+        # checkpoint at the first episode end at or after each save interval (exact resume), and at the end
+        if args.save_model and ((episode_ended and global_step >= next_save) or global_step == args.total_timesteps):
+            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
+                "algorithm": ALGORITHM,
+                "format": CHECKPOINT_FORMAT,
+                "env_id": args.env,
+                "args": asdict(args),
+                "run_name": run_name,
+                "global_step": global_step,
+                "episode": episode,
+                "episode_boundary": bool(episode_ended),
+                "policy": policy.state_dict(),
+                "model": model.state_dict(),
+                "qf1": qf1.state_dict(),
+                "qf2": qf2.state_dict(),
+                "qf1_target": qf1_target.state_dict(),
+                "qf2_target": qf2_target.state_dict(),
+                "actor_optimizer": actor_optimizer.state_dict(),
+                "q_optimizer": q_optimizer.state_dict(),
+                "model_optimizer": model_optimizer.state_dict(),
+                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                "rng": get_rng_state(env, shared_noise),
+                "buffer": rb.state_dict() if args.save_buffer else None,
+            })
+            next_save = (global_step // args.save_interval + 1) * args.save_interval
+        progress.update()
+
+    progress.close()
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    os.remove(os.path.join(run_dir, "INCOMPLETE"))
+    return run_dir
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

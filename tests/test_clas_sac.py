@@ -1,0 +1,239 @@
+"""Tests of clas_sac.py: the latent action model, its gradients, the warm-up, tiny runs in-process."""
+
+import math
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import clas_sac
+import envs
+
+KEYS = {
+    "charts/episodic_return", "charts/episodic_length", "charts/SPS",
+    "losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
+    "losses/actor_loss", "losses/alpha", "losses/alpha_loss",
+    "losses/elbo", "losses/reconstruction", "losses/reconstruction_mse", "losses/kl",
+}
+# a made-up two-agent layout: o_1 = obs[0:5], o_2 = obs[5:10], o_c = obs[10:14]; u_1 = 3, u_2 = 2 entries
+LAYOUT = envs.Layout((envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 10), slice(3, 5))), slice(10, 14))
+OBS_DIM, ACT_DIM = 14, 5
+
+
+def tiny_args(tmp_path, **overrides):
+    """A run of a few 30-step episodes with small networks, updates after 60 steps."""
+    fields = dict(
+        env="dual-arm-lift", seed=1, total_timesteps=120, warmup_steps=60, batch_size=16, hidden_dim=32,
+        model_hidden_dim=32, buffer_size=10_000, max_episode_steps=30, eval_frequency=0, eval_episodes=1,
+        runs_dir=str(tmp_path / "runs"),
+    )
+    fields.update(overrides)
+    return clas_sac.Args(**fields)
+
+
+def scalars(run_dir, without=("charts/SPS",)):
+    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {
+        tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
+        for tag in accumulator.Tags()["scalars"] if tag not in without
+    }
+
+
+def modules(observability="partial", seed=0, hidden=32):
+    torch.manual_seed(seed)
+    latent = clas_sac.LatentLayout(LAYOUT, observability)
+    return latent, clas_sac.Policy(latent, hidden), clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, hidden, hidden)
+
+
+def test_latent_layout_partial_and_full():
+    latent = clas_sac.LatentLayout(LAYOUT, "partial")
+    assert latent.policy_sizes == [3, 2, 6]  # v_i sized like u_i by default, then v_c
+    assert [o.tolist() for o in latent.policy_obs] == [list(range(0, 5)), list(range(5, 10)), list(range(10, 14))]
+    assert latent.decoder_obs[1].tolist() == list(range(5, 10)) + list(range(10, 14))  # decoder 2: (o_2, o_c)
+    assert latent.decoder_latent[1].tolist() == [3, 4, 5, 6, 7, 8, 9, 10]  # (v_2, v_c)
+    assert latent.shared_latent.tolist() == [5, 6, 7, 8, 9, 10]
+    full = clas_sac.LatentLayout(LAYOUT, "full", latent_shared_dim=4)
+    assert full.policy_sizes == [4] and full.policy_obs[0].tolist() == list(range(14))
+    assert all(o.tolist() == list(range(14)) and v.tolist() == [0, 1, 2, 3] for o, v in zip(full.decoder_obs, full.decoder_latent))
+
+
+def test_kl_closed_form_matches_monte_carlo_between_tanh_gaussians():
+    torch.manual_seed(0)
+    mean_q, mean_p = torch.rand(4, 3) * 1.2 - 0.6, torch.rand(4, 3) * 1.2 - 0.6
+    log_std_q, log_std_p = torch.rand(4, 3) * 0.8 - 1.5, torch.rand(4, 3) * 0.8 - 1.5
+    closed = clas_sac.gaussian_kl(mean_q, log_std_q, mean_p, log_std_p)
+    # E_q[log q(v) - log p(v)] with v = tanh(x): densities in v-space, Jacobians included
+    x = mean_q + log_std_q.exp() * torch.randn(200_000, 4, 3)
+    v = torch.tanh(x)
+    monte_carlo = (clas_sac.tanh_gaussian_log_prob(v, mean_q, log_std_q)
+                   - clas_sac.tanh_gaussian_log_prob(v, mean_p, log_std_p)).mean(0)
+    assert closed.min() > 0.05  # the pairs differ: the comparison below can fail
+    torch.testing.assert_close(monte_carlo, closed, rtol=0.03, atol=0.01)
+    assert torch.equal(clas_sac.gaussian_kl(mean_q, log_std_q, mean_q, log_std_q), torch.zeros(4))
+
+
+@pytest.mark.parametrize("observability", ["partial", "full"])
+def test_latent_model_learns_actions_generated_from_a_low_dimensional_variable(observability):
+    # u_i = tanh(W_i [z, o_i, o_c]) with z ~ U(-1, 1)^2 shared by the agents: every action is a known
+    # function of two numbers and what its agent observes (the structure the partial model assumes)
+    latent, _, model = modules(observability, hidden=64)
+    rng = torch.Generator().manual_seed(0)
+    inputs = [torch.cat([torch.arange(2), 2 + o]) for o in latent.decoder_obs]  # z, then decoder i's obs entries
+    W = [torch.randn(s.stop - s.start, len(i), generator=rng) / len(i) ** 0.5 for s, i in zip(latent.act_slices, inputs)]
+
+    def batch(n=256):
+        obs, z = torch.randn(n, OBS_DIM, generator=rng), torch.rand(n, 2, generator=rng) * 2 - 1
+        zo = torch.cat([z, obs], 1)
+        return obs, torch.cat([torch.tanh(zo[:, i] @ w.T) for i, w in zip(inputs, W)], 1)
+
+    def mse():
+        with torch.no_grad():
+            obs, actions = batch(2048)
+            return torch.nn.functional.mse_loss(model.elbo_terms(obs, actions)[2], actions).item()
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    before = mse()
+    for _ in range(600):
+        reconstruction, kl, _ = model.elbo_terms(*batch())
+        loss = -(reconstruction - kl).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    after = mse()
+    print(f"reconstruction MSE {before:.4f} -> {after:.4f} ({before / after:.0f}x)")
+    assert after < before / 10, (before, after)  # measured: 0.37 -> 0.009 (42x) partial, 0.41 -> 0.021 (20x) full
+
+
+def test_decoders_get_gradient_from_the_actor_loss_and_the_encoder_does_not():
+    latent, policy, model = modules()
+    qf = torch.nn.Sequential(torch.nn.Linear(OBS_DIM + ACT_DIM, 16), torch.nn.ReLU(), torch.nn.Linear(16, 1))
+    obs = torch.randn(32, OBS_DIM)
+    latents, log_pis, _ = policy.get_action(obs)
+    pi = model.decode_mean(obs, latents)  # as in the script's actor update
+    actor_loss = (0.1 * log_pis.sum(1, keepdim=True) - qf(torch.cat([obs, pi], 1))).mean()
+    actor_loss.backward()
+    for decoder in model.decoders:
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in decoder.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())
+    assert all(p.grad is None for p in model.encoder.parameters())
+    assert all(p.grad is None for p in model.priors.parameters())
+
+
+def test_agents_copies_of_the_central_policy_draw_the_same_shared_latent():
+    _, policy, _ = modules()
+    pi_c = policy.actors[policy.latent.shared_policy]
+    agents = [clas_sac.SharedNoise(seed=7), clas_sac.SharedNoise(seed=7)]  # one stream per agent, seeded alike
+    other = clas_sac.SharedNoise(seed=8)
+    o_c = torch.randn(1, 4)
+    for _ in range(5):  # a few exploration steps
+        v_a, v_b = (pi_c.get_action(o_c, agent.generator)[0] for agent in agents)
+        assert torch.equal(v_a, v_b)
+        assert not torch.equal(v_a, pi_c.get_action(o_c, other.generator)[0])
+        assert not torch.equal(v_a, pi_c.get_action(o_c)[0])  # the global stream would disagree
+
+
+def test_masking_the_shared_latent_changes_the_decoded_action():
+    _, policy, model = modules()
+    obs = torch.randn(8, OBS_DIM)
+    with torch.no_grad():
+        torch.manual_seed(3)
+        v, action = clas_sac.act(policy, model, obs, deterministic=True)
+        torch.manual_seed(3)
+        v_masked, masked = clas_sac.act(policy, model, obs, mask_shared_latent=True, deterministic=True)
+    shared = model.latent.shared_latent
+    assert torch.equal(v_masked[:, shared], torch.zeros(8, 6)) and not torch.equal(v[:, shared], v_masked[:, shared])
+    others = [i for i in range(v.shape[1]) if i not in shared.tolist()]
+    assert torch.equal(v[:, others], v_masked[:, others])  # same policy sample everywhere else
+    assert (action - masked).abs().max() > 1e-3
+
+
+def test_warmup_trains_only_the_latent_model(tmp_path):
+    # checkpoints at the episode ends 30, 60 (both in the warm-up), 90 and 120
+    run_dir = clas_sac.main(tiny_args(tmp_path, save_model=True, save_interval=30))
+    ckpt = {s: clas_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{s}.pt"), "dual-arm-lift")
+            for s in (30, 60, 90)}
+
+    def same(name, a, b):
+        return all(torch.equal(x, y) for x, y in zip(ckpt[a][name].values(), ckpt[b][name].values()))
+
+    for name in ("policy", "qf1", "qf2", "qf1_target"):
+        assert same(name, 30, 60), name  # warm-up: untouched
+        assert not same(name, 60, 90), name  # after it: trained
+    assert not same("model", 30, 60) and not same("model", 60, 90)  # the latent model trains throughout
+    assert torch.equal(ckpt[60]["log_alpha"], ckpt[30]["log_alpha"]) and not torch.equal(ckpt[90]["log_alpha"], ckpt[60]["log_alpha"])
+
+
+@pytest.mark.parametrize("observability", ["partial", "full"])
+@pytest.mark.parametrize("task", envs.TASK_IDS)
+def test_short_run_on_every_task_reaches_sac_and_round_trips(tmp_path, task, observability):
+    args = tiny_args(tmp_path, env=task, observability=observability, save_model=True, eval_frequency=120, max_episode_steps=20)
+    run_dir = clas_sac.main(args)
+    logs = scalars(run_dir, without=())
+    assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert [s for s, _ in logs["losses/actor_loss"]] == [100]  # after the 60 warm-up steps
+    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
+
+    checkpoint = clas_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), task)
+    env = gym.make(task)
+    latent = clas_sac.LatentLayout(env.unwrapped.layout, observability)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    rebuilt = [clas_sac.Policy(latent, 32), clas_sac.LatentActionModel(latent, obs_dim, act_dim, 32, 32)]
+    obs = torch.as_tensor(env.reset(seed=0)[0]).unsqueeze(0)
+    before = clas_sac.act(*rebuilt, obs, deterministic=True)[1]
+    rebuilt[0].load_state_dict(checkpoint["policy"])
+    rebuilt[1].load_state_dict(checkpoint["model"])
+    clas_sac.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
+    again = clas_sac.load_checkpoint(str(tmp_path / "again.pt"), task)
+    reloaded = [clas_sac.Policy(latent, 32), clas_sac.LatentActionModel(latent, obs_dim, act_dim, 32, 32)]
+    reloaded[0].load_state_dict(again["policy"])
+    reloaded[1].load_state_dict(again["model"])
+    with torch.no_grad():
+        action = clas_sac.act(*rebuilt, obs, deterministic=True)[1]
+        assert not torch.equal(action, before)  # loading changed the modules
+        assert torch.equal(clas_sac.act(*reloaded, obs, deterministic=True)[1], action)
+    env.close()
+
+
+def test_same_seed_same_numbers_and_resume_matches(tmp_path):
+    common = dict(save_model=True, save_buffer=True, save_interval=60, eval_frequency=60)
+    first = clas_sac.main(tiny_args(tmp_path / "a", **common))
+    second = clas_sac.main(tiny_args(tmp_path / "b", **common))
+    other = clas_sac.main(tiny_args(tmp_path / "c", **common, seed=2))
+    assert scalars(first) == scalars(second)
+    assert scalars(first)["losses/qf1_loss"] != scalars(other)["losses/qf1_loss"]
+    resumed = clas_sac.main(tiny_args(tmp_path / "d", **common, resume=os.path.join(first, "checkpoints", "step_60.pt")))
+    expected = {tag: [(s, v) for s, v in events if s > 60] for tag, events in scalars(first).items()}
+    assert expected["losses/actor_loss"] and expected["losses/elbo"]
+    assert scalars(resumed) == expected
+
+
+def test_save_latents_writes_the_evaluation_episode(tmp_path):
+    run_dir = clas_sac.main(tiny_args(tmp_path, eval_frequency=120, save_latents=True))
+    trace = np.load(os.path.join(run_dir, "latents", "step_120.npz"))
+    assert trace["latent"].shape == (30, 7 + 7 + 6) and trace["action"].shape == (30, 14) and trace["obs"].shape == (30, 49)
+    assert np.abs(trace["latent"]).max() < 1 and np.abs(trace["action"]).max() <= 1
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"env": "Pendulum-v1"}, r"--env 'Pendulum-v1' has no multi-agent layout.*dual-arm-lift"),
+    ({"warmup_steps": 120}, r"--warmup-steps must be in \[0, --total-timesteps=120\), got 120"),
+    ({"observability": "full", "latent_agent_dim": 4}, r"--latent-agent-dim=4 .* only with --observability partial"),
+    ({"latent_shared_dim": 0}, r"--latent-shared-dim must be positive, got 0"),
+    ({"kl_weight": -1.0}, r"--kl-weight >= 0"),
+])
+def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        clas_sac.main(tiny_args(tmp_path, **overrides))
+    assert not (tmp_path / "runs").exists()
+
+
+def test_checkpoint_of_another_algorithm_is_refused(tmp_path):
+    path = tmp_path / "single.pt"
+    torch.save({"algorithm": "sac_single", "format": 1, "env_id": "dual-arm-lift"}, path)
+    with pytest.raises(ValueError, match=r"written by 'sac_single', expected 'clas_sac'"):
+        clas_sac.main(tiny_args(tmp_path, resume=str(path)))
+    assert not (tmp_path / "runs").exists()
