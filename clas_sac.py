@@ -183,7 +183,7 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
 
 
 def episode_seed(seed, stream, episode):
-    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval, episode index)."""
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 2 shared noise, episode index)."""
     return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
 
 
@@ -620,7 +620,7 @@ def main(args: Args) -> str:
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy = Policy(latent, args.hidden_dim).to(device)
     model = LatentActionModel(latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim).to(device)
-    shared_noise = SharedNoise(args.seed, device)
+    shared_noise = SharedNoise(episode_seed(args.seed, 2, 0), device)  # stream 2: the agents' common noise
     qf1 = SoftQNetwork(env, args.hidden_dim).to(device)
     qf2 = SoftQNetwork(env, args.hidden_dim).to(device)
     qf1_target = SoftQNetwork(env, args.hidden_dim).to(device)
