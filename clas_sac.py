@@ -490,6 +490,26 @@ def evaluate(policy, model, env, num_episodes, seed, device, mask_shared_latent=
     return (*result, trace) if record else result
 
 
+def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False):
+    """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (action, latent action v)."""
+    args = checkpoint["args"]
+    latent = LatentLayout(env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"])
+    obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    policy, model = Policy(latent, args["hidden_dim"]).to(device), LatentActionModel(
+        latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"]).to(device)
+    policy.load_state_dict(checkpoint["policy"])
+    model.load_state_dict(checkpoint["model"])
+
+    def step(obs):
+        with torch.no_grad():
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
+            v, action = act(policy, model, obs_t, mask_shared_latent, deterministic=True)
+        return action[0].cpu().numpy(), v[0].cpu().numpy()
+
+    step.shared_latent = latent.shared_latent.numpy()  # v_c's entries of v, for the latent analysis
+    return step
+
+
 def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
     if args.env not in envs.TASK_IDS:  # CLAS needs the agents' layout (o_i, o_c, u_i) of a project task

@@ -153,9 +153,13 @@ class _LeanJointVelocity:
         self.derr_buf, self.derr_size, self.derr_ptr = np.zeros((5, n)), 0, 4  # robosuite's RingBuffer(length=5)
         self.saturated = np.zeros(n, dtype=bool)
 
-    def set_goal(self, action):
+    def goal(self, action) -> np.ndarray:
+        """The joint velocities (rad/s) commanded by `action`: robosuite's scale_action, then its limits."""
         u = np.clip(action[self.action_index], self.in_low, self.in_high)
-        self.goal_vel = np.clip((u - self.in_mid) * self.scale + self.out_mid, self.vel_low, self.vel_high)
+        return np.clip((u - self.in_mid) * self.scale + self.out_mid, self.vel_low, self.vel_high)
+
+    def set_goal(self, action):
+        self.goal_vel = self.goal(action)
 
     def apply(self, data):
         """Writes the arms' torques into `data.ctrl`; call between mj_step1 and mj_step2."""
@@ -531,6 +535,7 @@ class RobosuiteTask(gym.Env):
         robots_acts = list(zip(self.sim_env.robots, [a.act for a in agents]))
         self._law = _LeanJointVelocity(*zip(*[ra for ra, j in zip(robots_acts, jv) if j])) if any(jv) else None
         self._other_robots = [ra for ra, j in zip(robots_acts, jv) if not j]
+        self._jv_agents = [i for i, j in enumerate(jv) if j]
         self._substeps = int(self.sim_env.control_timestep / self.sim_env.model_timestep)  # as robosuite
 
     def _observe(self) -> np.ndarray:
@@ -563,6 +568,17 @@ class RobosuiteTask(gym.Env):
         reward = self._step_lean(action) if self.lean else self.sim_env.step(action)[1]
         self._t += 1
         return self._observe(), float(reward), False, False, dict(self.sim_env.reward_terms)
+
+    def commanded_joint_velocities(self, action) -> list:
+        """Per agent, the joint velocities (rad/s) that `action` commands, or None for an agent whose
+        controller is not joint velocity (the Sawyer's OSC_POSE); for the coordination plots."""
+        commanded = [None] * self.layout.n_agents
+        if self._law is not None:
+            goal, at = self._law.goal(np.asarray(action, dtype=np.float64)), 0
+            for i in self._jv_agents:
+                n = self.layout.agents[i].act.stop - self.layout.agents[i].act.start
+                commanded[i], at = goal[at:at + n], at + n
+        return commanded
 
     def _step_lean(self, action) -> float:
         env, model, data = self.sim_env, self.sim_env.sim.model._model, self.sim_env.sim.data._data

@@ -312,6 +312,19 @@ def evaluate(actor, env, num_episodes, seed, device, video_name=None):
     return float(np.mean(returns)), (float(np.mean(successes)) if successes else None)
 
 
+def deterministic_policy(checkpoint, env, device="cpu"):
+    """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (action, None: no latent)."""
+    actor = Actor(env, checkpoint["args"]["hidden_dim"]).to(device)
+    actor.load_state_dict(checkpoint["actor"])
+
+    def policy(obs):
+        with torch.no_grad():
+            action = actor.get_mean_action(torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+        return action[0].cpu().numpy(), None
+
+    return policy
+
+
 def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
     if args.env not in gym.registry:

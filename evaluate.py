@@ -1,0 +1,337 @@
+"""Evaluate trained checkpoints: the paper's robustness sweep, masking ablation, latent and coordination plots.
+
+    python evaluate.py FULL_DEC.pt SHARED_Q.pt CLAS.pt --sweep          # the robustness table, side by side
+    python evaluate.py CLAS.pt --mask --latents --coordination --video  # CLAS's analyses and an MP4
+
+Every checkpoint names its algorithm and task; the algorithm's own script loads it (checking it)
+and builds its mean-action policy (`deterministic_policy`), so nothing here copies a network.
+Episodes use seeds `--seed`, `--seed + 1`, ...: the same episodes for every checkpoint and every
+force range. Success is `info["success"]` at an episode's last step. Outputs go to `--out`,
+each written atomically (a temporary file, then a rename): a file that exists is complete.
+
+- `--sweep`: for each force range (default: none and the paper's [0, 50], ..., [300, 350] N,
+  on the pot during steps 10-100), success rate and mean episode reward over `--episodes`
+  episodes per checkpoint: `sweep.csv` and `sweep.md` (the paper's table, plus rewards).
+- `--mask` (CLAS): episode reward and success with and without v_c zeroed: `mask.csv`, `mask.md`.
+- `--latents` (CLAS, lift tasks): one episode's latent actions, `latents.png` (every dimension
+  over time) and `latents.npz`, and the lagged Pearson correlation of each shared latent
+  dimension with the pot's height, corr(v_c[t], d[t + lag]) for lag in [-max_lag, max_lag]:
+  the best lag (largest |corr|) per dimension in `latent_correlation.csv`.
+- `--coordination`: one episode's commanded against achieved joint velocity, a scatter panel
+  per joint and joint-velocity arm: `coordination.png`.
+- `--video`: an MP4 of one episode (`episode.mp4`, offscreen EGL rendering).
+"""
+
+import csv
+import importlib
+import io
+import os
+from dataclasses import dataclass
+
+import gymnasium as gym
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import envs  # noqa: E402
+from plot import atomic_write  # noqa: E402  (temporary file, then rename)
+
+ALGORITHMS = ("sac_single", "clas_sac", "laser_sac", "sac_fulldec", "sac_sharedq")
+
+
+@dataclass
+class Args:
+    checkpoints: tyro.conf.Positional[tuple[str, ...]]
+    """checkpoint files (`--save-model` output of any algorithm script), all for the same task"""
+    env: str | None = None
+    """the task the checkpoints must be for (None: the one they name)"""
+    sweep: bool = False
+    """the disturbance sweep: success rate and reward per force range"""
+    force_ranges: tuple[str, ...] = ()
+    """force ranges for --sweep as LO,HI in N, "none" for no force (default: none and the paper's seven)"""
+    mask: bool = False
+    """CLAS only: reward with and without the shared latent v_c zeroed"""
+    latents: bool = False
+    """CLAS only, lift tasks: latent actions over an episode and their lagged correlation with the pot's height"""
+    max_lag: int = 20
+    """largest lag (control steps, both signs) of the latent-height correlation"""
+    coordination: bool = False
+    """commanded against achieved joint velocity of every joint of every joint-velocity arm"""
+    video: bool = False
+    """an MP4 of one episode per checkpoint"""
+    episodes: int = 10
+    """episodes per force range and per masking setting (the paper: 10)"""
+    max_episode_steps: int | None = None
+    """shorter episodes than the task's 500 steps (for quick checks)"""
+    seed: int = 0
+    """seed of the first episode; episode k uses seed + k"""
+    out: str = "evaluation"
+    """output folder"""
+    device: str = "cpu"
+    """torch device of the policies"""
+
+
+def load(path, env_id=None):
+    """(algorithm module, checkpoint): the algorithm read from the file, then its own checks."""
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
+    algorithm = raw.get("algorithm") if isinstance(raw, dict) else None
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"{path!r} is not a checkpoint of this project (algorithm {algorithm!r}); valid: {', '.join(ALGORITHMS)}")
+    module = importlib.import_module(algorithm)
+    return module, module.load_checkpoint(path, env_id)
+
+
+def make_env(env_id, max_episode_steps=None, **options):
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    return gym.make(env_id, **kwargs, **options)
+
+
+def run_episode(policy, env, seed, frames=False):
+    """One episode of the mean-action policy; every step's observation, action, latent and info."""
+    obs, info = env.reset(seed=seed)
+    trace = {"obs": [], "action": [], "latent": [], "reward": [], "info": [], "frames": []}
+    done = False
+    while not done:
+        action, latent = policy(obs)
+        trace["obs"].append(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
+        for key, value in (("action", action), ("latent", latent), ("reward", reward), ("info", info)):
+            trace[key].append(value)
+        if frames:
+            trace["frames"].append(env.render())
+        done = terminated or truncated
+    trace["return"] = float(np.sum(trace["reward"]))
+    trace["success"] = float(info.get("success", False))
+    trace["final_obs"] = obs
+    return trace
+
+
+def write_text(path, text):
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def save_figure(fig, path):
+    atomic_write(path, lambda f: fig.savefig(f, format=os.path.splitext(path)[1][1:], dpi=120, bbox_inches="tight"))
+    plt.close(fig)
+
+
+def write_table(path_stem, rows, columns):
+    """rows (list of dicts) as CSV and as a Markdown table."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text(path_stem + ".csv", buffer.getvalue())
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(f"{row[c]:.3f}" if isinstance(row[c], float) else str(row[c]) for c in columns) + " |"
+              for row in rows]
+    write_text(path_stem + ".md", "\n".join(lines) + "\n")
+
+
+def parse_ranges(texts):
+    """("none", "0,50", ...) -> [None, (0.0, 50.0), ...]; the paper's eight by default."""
+    if not texts:
+        return [None, *envs.PAPER_FORCE_RANGES]
+    ranges = []
+    for text in texts:
+        if text == "none":
+            ranges.append(None)
+            continue
+        try:
+            lo, hi = (float(x) for x in text.split(","))
+        except ValueError:
+            raise ValueError(f"--force-ranges entry {text!r}: expected LO,HI in N (e.g. 300,350) or none") from None
+        ranges.append((lo, hi))
+    return ranges
+
+
+def range_label(force_range):
+    return "none" if force_range is None else f"[{force_range[0]:g}, {force_range[1]:g}]"
+
+
+def lagged_correlation(x, y, max_lag):
+    """Pearson corr(x[t], y[t + lag]) for lag = -max_lag..max_lag (NaN where x or y is constant)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    lags, corrs = np.arange(-max_lag, max_lag + 1), []
+    for lag in lags:
+        a, b = (x[:len(x) - lag], y[lag:]) if lag >= 0 else (x[-lag:], y[:len(y) + lag])
+        corrs.append(np.corrcoef(a, b)[0, 1] if len(a) > 2 and a.std() > 0 and b.std() > 0 else np.nan)
+    return lags, np.array(corrs)
+
+
+def sweep(loaded, labels, env_id, args, progress):
+    rows = []
+    for force_range in parse_ranges(args.force_ranges):
+        env = make_env(env_id, args.max_episode_steps, force_range=force_range)
+        for (module, checkpoint), label in zip(loaded, labels):
+            policy = module.deterministic_policy(checkpoint, env, args.device)
+            traces = [run_episode(policy, env, args.seed + k) for k in range(args.episodes)]
+            progress.update(args.episodes)
+            returns = [t["return"] for t in traces]
+            rows.append({"checkpoint": label, "force_range": range_label(force_range),
+                         "success_rate": float(np.mean([t["success"] for t in traces])),
+                         "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns))})
+        env.close()
+    columns = ["checkpoint", "force_range", "success_rate", "mean_return", "std_return"]
+    write_table(os.path.join(args.out, "sweep"), rows, columns)
+
+    # the paper's layout: a row per force range, a column per checkpoint
+    lines = ["| force range (N) | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    for force_range in dict.fromkeys(row["force_range"] for row in rows):
+        cells = [next(r for r in rows if r["force_range"] == force_range and r["checkpoint"] == label) for label in labels]
+        lines.append(f"| {force_range} | " + " | ".join(f"{100 * c['success_rate']:.0f}% ({c['mean_return']:.1f})" for c in cells) + " |")
+    lines.append(f"\nsuccess rate over {args.episodes} episodes (mean episode reward)")
+    write_text(os.path.join(args.out, "sweep.md"), "\n".join(lines) + "\n")
+    return rows
+
+
+def mask_ablation(module, checkpoint, label, env, args, progress):
+    rows = []
+    for masked in (False, True):
+        policy = module.deterministic_policy(checkpoint, env, args.device, mask_shared_latent=masked)
+        traces = [run_episode(policy, env, args.seed + k) for k in range(args.episodes)]
+        progress.update(args.episodes)
+        rows.append({"checkpoint": label, "shared_latent": "zeroed" if masked else "as learned",
+                     "mean_return": float(np.mean([t["return"] for t in traces])),
+                     "success_rate": float(np.mean([t["success"] for t in traces]))})
+    return rows
+
+
+def latent_analysis(module, checkpoint, env, args, stem):
+    policy = module.deterministic_policy(checkpoint, env, args.device)
+    trace = run_episode(policy, env, args.seed)
+    latent = np.array(trace["latent"])  # (steps, latent_dim)
+    height = np.array([info["pot_height"] for info in trace["info"]])  # after each step, as the latent acted
+    shared = policy.shared_latent
+    atomic_write(stem + "latents.npz", lambda f: np.savez(f, latent=latent, pot_height=height, shared=shared))
+
+    fig, (ax_v, ax_h) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for k in range(latent.shape[1]):
+        ax_v.plot(latent[:, k], lw=1.2 if k in shared else 0.6, ls="-" if k in shared else ":",
+                  label=f"v_c[{list(shared).index(k)}]" if k in shared else None)
+    ax_v.set_ylabel("latent action (dotted: v_i)")
+    ax_v.legend(fontsize=7, ncol=3)
+    ax_h.plot(height, color="k")
+    ax_h.set_ylabel("pot height d (m)")
+    ax_h.set_xlabel("control step")
+    save_figure(fig, stem + "latents.png")
+
+    rows = []
+    for j, k in enumerate(shared):
+        lags, corrs = lagged_correlation(latent[:, k], height, args.max_lag)
+        best = int(np.nanargmax(np.abs(corrs))) if np.isfinite(corrs).any() else 0
+        rows.append({"dimension": f"v_c[{j}]", "latent_index": int(k), "best_lag": int(lags[best]),
+                     "correlation": float(corrs[best])})
+    return rows
+
+
+def coordination_plot(module, checkpoint, env, args, path):
+    policy = module.deterministic_policy(checkpoint, env, args.device)
+    trace = run_episode(policy, env, args.seed)
+    task, layout = env.unwrapped, env.unwrapped.layout
+    commanded = [task.commanded_joint_velocities(a) for a in trace["action"]]
+    # achieved: the joint velocities observed after each step, o_i = [q (n), dq/dt (n), eef pose (7)]
+    after = trace["obs"][1:] + [trace["final_obs"]]
+    arms = [i for i, c in enumerate(commanded[0]) if c is not None]
+    n_joints = max(len(commanded[0][i]) for i in arms)
+    fig, axes = plt.subplots(len(arms), n_joints, figsize=(2.4 * n_joints, 2.6 * len(arms)), squeeze=False, layout="constrained")
+    for row, i in enumerate(arms):
+        agent, n = layout.agents[i], len(commanded[0][i])
+        achieved = np.array([obs[agent.obs][n:2 * n] for obs in after])
+        wanted = np.array([c[i] for c in commanded])
+        for j in range(n):
+            ax = axes[row, j]
+            ax.scatter(wanted[:, j], achieved[:, j], s=4, alpha=0.5)
+            lim = max(np.abs(wanted[:, j]).max(), np.abs(achieved[:, j]).max(), 1e-3) * 1.1
+            ax.plot([-lim, lim], [-lim, lim], "k--", lw=0.6)
+            ax.set_title(f"arm {i} ({agent.robot}), joint {j + 1}", fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.supxlabel("commanded joint velocity (rad/s)")
+    fig.supylabel("achieved joint velocity (rad/s)")
+    save_figure(fig, path)
+    return len(arms) * n_joints
+
+
+def write_video(module, checkpoint, env_id, args, path):
+    import cv2  # opencv ships with robosuite
+
+    env = make_env(env_id, args.max_episode_steps, render_mode="rgb_array")
+    trace = run_episode(module.deterministic_policy(checkpoint, env, args.device), env, args.seed, frames=True)
+    env.close()
+    height, width = trace["frames"][0].shape[:2]
+    writer = cv2.VideoWriter(path + ".tmp.mp4", cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_FREQ, (width, height))
+    for frame in trace["frames"]:
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    writer.release()
+    os.replace(path + ".tmp.mp4", path)
+
+
+def main(args: Args):
+    """Run what the flags ask for; every check that can fail runs before anything is written."""
+    if not args.checkpoints:
+        raise ValueError("give at least one checkpoint")
+    if not (args.sweep or args.mask or args.latents or args.coordination or args.video):
+        raise ValueError("nothing to do: choose one or more of --sweep --mask --latents --coordination --video")
+    if args.episodes <= 0 or args.max_lag < 0:
+        raise ValueError(f"need --episodes > 0 and --max-lag >= 0, got {args.episodes}, {args.max_lag}")
+    parse_ranges(args.force_ranges)
+    loaded = [load(path, args.env) for path in args.checkpoints]
+    tasks = {checkpoint["env_id"] for _, checkpoint in loaded}
+    if len(tasks) > 1:
+        raise ValueError(f"the checkpoints are for different tasks {sorted(tasks)}: evaluate one task at a time")
+    env_id = tasks.pop()
+    if env_id not in envs.TASK_IDS and (args.sweep or args.latents or args.coordination):
+        raise ValueError(f"--sweep, --latents and --coordination need one of the project's tasks {envs.TASK_IDS}, not {env_id!r}")
+    for path, (module, checkpoint) in zip(args.checkpoints, loaded):
+        if (args.mask or args.latents) and checkpoint["algorithm"] != "clas_sac":
+            raise ValueError(f"--mask and --latents are CLAS-only: {path!r} is a {checkpoint['algorithm']} checkpoint")
+    if args.latents and "lift" not in env_id:
+        raise ValueError(f"--latents correlates the latent with the pot's height: a lift task, not {env_id!r}")
+    labels = [checkpoint["algorithm"] for _, checkpoint in loaded]
+    if len(set(labels)) < len(labels):  # two runs of one algorithm: name them by run
+        labels = [f"{checkpoint['algorithm']} ({checkpoint['run_name']})" for _, checkpoint in loaded]
+
+    os.makedirs(args.out, exist_ok=True)
+    n_ranges = len(parse_ranges(args.force_ranges))
+    total = (args.sweep * n_ranges * len(loaded) + args.mask * 2 * len(loaded)) * args.episodes
+    results = {}
+    with tqdm(total=total, desc="episodes", dynamic_ncols=True) as progress:
+        if args.sweep:
+            results["sweep"] = sweep(loaded, labels, env_id, args, progress)
+        env = make_env(env_id, args.max_episode_steps)
+        mask_rows, correlation_rows = [], []
+        for (module, checkpoint), label in zip(loaded, labels):
+            stem = os.path.join(args.out, "" if len(loaded) == 1 else f"{label.replace(' ', '_')}_")
+            if args.mask:
+                mask_rows += mask_ablation(module, checkpoint, label, env, args, progress)
+            if args.latents:
+                correlation_rows += [{"checkpoint": label, **row} for row in latent_analysis(module, checkpoint, env, args, stem)]
+            if args.coordination:
+                results.setdefault("coordination_panels", []).append(
+                    coordination_plot(module, checkpoint, env, args, stem + "coordination.png"))
+            if args.video:
+                write_video(module, checkpoint, env_id, args, stem + "episode.mp4")
+        env.close()
+    if args.mask:
+        write_table(os.path.join(args.out, "mask"), mask_rows, ["checkpoint", "shared_latent", "mean_return", "success_rate"])
+        results["mask"] = mask_rows
+    if args.latents:
+        write_table(os.path.join(args.out, "latent_correlation"), correlation_rows,
+                    ["checkpoint", "dimension", "latent_index", "best_lag", "correlation"])
+        results["latents"] = correlation_rows
+    for name in ("sweep", "mask", "latent_correlation"):
+        if os.path.exists(os.path.join(args.out, name + ".md")):
+            print(open(os.path.join(args.out, name + ".md")).read())
+    return results
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

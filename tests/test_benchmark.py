@@ -1,0 +1,241 @@
+"""Tests of benchmark.py: the exact commands, real tiny sac_single runs, failures, Ctrl-C, Slurm (about 40 s).
+
+    pytest tests/test_benchmark.py
+"""
+
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+import types
+
+import pytest
+import tyro
+
+import benchmark
+import plot
+
+TINY = "--total-timesteps 300 --learning-starts 100 --eval-frequency 0 --batch-size 32 --hidden-dim 32 --buffer-size 1000"
+
+# A stand-in algorithm script: records how it was called, then sleeps or exits with a given code.
+FAKE_SCRIPT = '''ALGORITHM = "{name}"
+import os, sys, time
+args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+os.makedirs(args["--runs-dir"], exist_ok=True)
+with open(os.path.join(args["--runs-dir"], args["--seed"] + ".pid"), "w") as f:
+    f.write(str(os.getpid()))
+print("fake run", " ".join(sys.argv[1:]))
+time.sleep({sleep})
+sys.exit({code})
+'''
+
+
+def read(path):
+    with open(path) as f:
+        return f.read()
+
+
+def fake_scripts(folder, sleep=0, code=0, names=("algo_a", "algo_b")):
+    for name in names:
+        (folder / f"{name}.py").write_text(FAKE_SCRIPT.format(name=name, sleep=sleep, code=code))
+    (folder / "helpers.py").write_text("X = 1\n")  # a .py file that is not an algorithm script
+    return str(folder)
+
+
+def test_dry_run_prints_exactly_the_commands_in_algo_env_seed_order(tmp_path, capsys):
+    scripts = fake_scripts(tmp_path)
+    runs = str(tmp_path / "runs")
+    args = benchmark.Args(
+        algos=("algo_b", "algo_a"), envs=("four-arm-lift", "dual-arm-lift"), seeds=(2, 1),
+        extra="--total-timesteps 1000 --learning-starts 100", algo_extra=("algo_a=--note 'two words'",),
+        runs_dir=runs, scripts_dir=scripts, dry_run=True,
+    )
+
+    def command(algo, env, seed):
+        extra = ["--note", "two words"] if algo == "algo_a" else []
+        return [sys.executable, os.path.join(scripts, f"{algo}.py"), "--env", env, "--seed", seed, "--runs-dir", runs,
+                "--total-timesteps", "1000", "--learning-starts", "100", *extra]
+
+    expected = [command(a, e, s) for a in ("algo_b", "algo_a") for e in ("four-arm-lift", "dual-arm-lift") for s in ("2", "1")]
+    assert benchmark.build_commands(args) == expected
+    assert benchmark.main(args) == 0
+    assert capsys.readouterr().out.splitlines() == [shlex.join(c) for c in expected]
+    assert not os.path.exists(runs)  # nothing ran
+
+
+def test_dry_run_uses_the_repository_scripts_and_slurm_dry_run_needs_no_submitit(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "submitit", None)  # `import submitit` now fails
+    args = benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), seeds=(7,), runs_dir="runs", dry_run=True)
+    assert benchmark.main(args) == 0
+    local = capsys.readouterr().out
+    assert local == shlex.join([sys.executable, os.path.join(benchmark.REPO_DIR, "sac_single.py"),
+                                "--env", "Pendulum-v1", "--seed", "7", "--runs-dir", "runs"]) + "\n"
+    args.backend = "slurm"
+    assert benchmark.main(args) == 0
+    assert capsys.readouterr().out == local
+
+
+def test_cli_takes_extra_flags_written_with_equals():
+    args = tyro.cli(benchmark.Args, args=[
+        "--algos", "sac_single", "--envs", "Pendulum-v1", "dual-arm-lift", "--seeds", "1", "2",
+        "--extra=--total-timesteps 300 --learning-starts 100", "--algo-extra", "sac_single=--gamma 0.9",
+    ])
+    assert (args.algos, args.envs, args.seeds) == (("sac_single",), ("Pendulum-v1", "dual-arm-lift"), (1, 2))
+    assert benchmark.build_commands(args)[0][-6:] == ["--total-timesteps", "300", "--learning-starts", "100", "--gamma", "0.9"]
+
+
+def test_unknown_algorithm_is_a_clear_error_listing_the_available_ones():
+    with pytest.raises(SystemExit, match="unknown algorithm 'no_such_algo'") as error:
+        benchmark.build_commands(benchmark.Args(algos=("no_such_algo",), envs=("Pendulum-v1",)))
+    assert "does not exist" in str(error.value)
+    assert "sac_single" in str(error.value).split("available:")[1]
+    assert "envs" not in str(error.value).split("available:")[1]  # a module, not an algorithm
+    with pytest.raises(SystemExit, match="'envs'.*is not an algorithm script"):
+        benchmark.build_commands(benchmark.Args(algos=("envs",), envs=("Pendulum-v1",)))
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"extra": "--seed 3"}, "--extra sets --seed"),
+    ({"extra": "--runs-dir=elsewhere"}, "--extra sets --runs-dir"),
+    ({"extra": "--x 'unclosed"}, "cannot split --extra"),
+    ({"envs": ("bad__env",)}, "bad --envs value 'bad__env'"),
+    ({"seeds": (1, 1)}, "--seeds repeats a value"),
+    ({"seeds": ()}, "--seeds needs at least one value"),
+    ({"algo_extra": ("--gamma 0.9",)}, "is not ALGO=FLAGS"),
+    ({"algo_extra": ("clas_sac=--gamma 0.9",)}, "is not ALGO=FLAGS"),
+    ({"workers": 0}, "--workers must be at least 1"),
+])
+def test_bad_grid_arguments_are_clear_errors(fields, message):
+    args = benchmark.Args(**{"algos": ("sac_single",), "envs": ("Pendulum-v1",), **fields})
+    with pytest.raises(SystemExit, match=message.replace("'", ".")):
+        benchmark.main(args)
+
+
+def test_default_workers_is_cores_over_threads_per_run():
+    cores = len(os.sched_getaffinity(0))
+    assert benchmark.default_workers(1) == cores
+    assert benchmark.default_workers(2) == max(1, cores // 2)
+    assert benchmark.default_workers(10_000) == 1
+
+
+def test_local_grid_of_two_tiny_pendulum_runs_is_ok_and_leaves_finished_run_dirs(tmp_path, capsys):
+    runs = str(tmp_path / "runs")
+    args = benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), seeds=(1, 2), extra=TINY, runs_dir=runs, workers=2)
+    assert benchmark.main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("| ok |") == 2 and "2 ok of 2 runs" in out
+    for seed in (1, 2):
+        log = os.path.join(runs, "logs", f"Pendulum-v1__sac_single__{seed}.log")
+        assert log in out and "--seed" in read(log)
+    run_dirs = sorted(name for name in os.listdir(runs) if name != "logs")
+    assert [plot.parse_run_name(name) for name in run_dirs] == [("Pendulum-v1", "sac_single", 1), ("Pendulum-v1", "sac_single", 2)]
+    for name in run_dirs:
+        assert not os.path.exists(os.path.join(runs, name, "INCOMPLETE"))
+    # and plot.py reads them: one 200-step episode each within 300 steps
+    loaded, skipped = plot.load_runs(runs, "charts/episodic_return")
+    assert skipped == [] and [list(run.steps) for run in loaded] == [[200], [200]]
+
+
+@pytest.mark.parametrize("extra, env, returncode, in_log", [
+    (TINY + " --no-such-flag 1", "Pendulum-v1", 2, "no-such-flag"),  # tyro rejects the flag
+    (TINY, "NoSuchEnv-v0", 1, "unknown --env 'NoSuchEnv-v0'"),  # the script raises
+])
+def test_failing_run_is_reported_failed_with_its_return_code(tmp_path, capsys, extra, env, returncode, in_log):
+    runs = str(tmp_path / "runs")
+    args = benchmark.Args(algos=("sac_single",), envs=(env,), seeds=(1,), extra=extra, runs_dir=runs)
+    assert benchmark.main(args) == 1
+    out = capsys.readouterr().out
+    assert f"| FAILED (rc={returncode}) |" in out and "1 FAILED of 1 runs" in out
+    [log] = benchmark.log_paths(args)
+    assert in_log in read(log)
+
+
+def test_a_failure_does_not_hide_the_other_runs(tmp_path):
+    scripts = str(tmp_path / "scripts")
+    os.makedirs(scripts)
+    fake_scripts(tmp_path / "scripts", code=0, names=("good",))
+    fake_scripts(tmp_path / "scripts", code=3, names=("bad",))
+    args = benchmark.Args(algos=("bad", "good"), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir=str(tmp_path / "runs"))
+    results = benchmark.run_local(benchmark.build_commands(args), 2, benchmark.log_paths(args), progress=False)
+    assert [(r.status, r.returncode) for r in results] == [("FAILED", 3), ("FAILED", 3), ("ok", 0), ("ok", 0)]
+    assert not benchmark.interrupted(results)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_terminates_the_children_and_reports_every_run(tmp_path, signum):
+    scripts = fake_scripts(tmp_path, sleep=120)
+    runs = tmp_path / "runs"
+    runner = subprocess.Popen(
+        [sys.executable, os.path.join(benchmark.REPO_DIR, "benchmark.py"), "--algos", "algo_a", "--envs", "e",
+         "--seeds", "1", "2", "3", "--workers", "2", "--scripts-dir", scripts, "--runs-dir", str(runs)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    try:
+        pid_files = [runs / "1.pid", runs / "2.pid"]
+        for _ in range(600):  # until both children run (a liveness bound, not a speed check)
+            if all(p.exists() and p.read_text() for p in pid_files):
+                break
+            time.sleep(0.1)
+        children = [int(p.read_text()) for p in pid_files]
+        runner.send_signal(signum)
+        out, err = runner.communicate(timeout=60)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    assert runner.returncode == 130, err
+    assert out.count("| INTERRUPTED (rc=-15) |") == 2 and out.count("| not run |") == 1
+    assert "2 INTERRUPTED, 1 not run of 3 runs" in out
+    for pid in children:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_slurm_backend_without_submitit_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "submitit", None)
+    args = benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), backend="slurm")
+    with pytest.raises(SystemExit, match="pip install submitit"):
+        benchmark.main(args)
+
+
+def test_slurm_backend_submits_one_job_per_run_with_the_same_commands(tmp_path, monkeypatch, capsys):
+    class FakeExecutor:  # records what submitit's AutoExecutor is asked
+        def __init__(self, folder, cluster=None):
+            self.folder, self.cluster, self.parameters = folder, cluster, {}
+            executors.append(self)
+
+        def update_parameters(self, **parameters):
+            self.parameters.update(parameters)
+
+        def map_array(self, fn, *iterables):
+            self.fn, self.calls = fn, list(zip(*iterables))
+            return [types.SimpleNamespace(job_id=f"42_{i}") for i in range(len(self.calls))]
+
+    executors = []
+    monkeypatch.setitem(sys.modules, "submitit", types.SimpleNamespace(AutoExecutor=FakeExecutor))
+    scripts = fake_scripts(tmp_path)
+    monkeypatch.chdir(tmp_path)  # a relative --runs-dir, as typed on a login node
+    args = benchmark.Args(algos=("algo_a",), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir="runs", backend="slurm",
+                          slurm_partition="cpu", slurm_time_min=90, slurm_cpus=4, slurm_mem_gb=8)
+    assert benchmark.main(args) == 0
+    [executor] = executors
+    assert (executor.folder, executor.cluster) == (os.path.join("runs", "slurm"), "slurm")
+    assert executor.parameters == {"name": "clas-benchmark", "timeout_min": 90, "cpus_per_task": 4, "mem_gb": 8, "nodes": 1,
+                                       "tasks_per_node": 1, "slurm_partition": "cpu"}
+    logs = [str(tmp_path / "runs" / "logs" / f"e__algo_a__{seed}.log") for seed in (1, 2)]
+    assert [call[:3] for call in executor.calls] == [
+        (command, log, str(tmp_path)) for command, log in zip(benchmark.build_commands(args), logs)]
+    assert f"job 42_1: {shlex.join(benchmark.build_commands(args)[1])}" in capsys.readouterr().out
+    # what a job does on the node, wherever Slurm starts it: the command from the submitting folder, output in the log
+    monkeypatch.chdir("/")
+    assert executor.fn(*executor.calls[0]) == logs[0]
+    assert "fake run --env e --seed 1 --runs-dir runs" in read(logs[0])
+    assert (tmp_path / "runs" / "1.pid").exists()  # the relative --runs-dir meant the submitting folder
+
+
+def test_slurm_job_function_raises_when_the_run_fails(tmp_path):
+    log = str(tmp_path / "logs" / "x.log")
+    with pytest.raises(RuntimeError, match="exited with 5"):
+        benchmark.run_logged([sys.executable, "-c", "print('boom'); raise SystemExit(5)"], log, str(tmp_path), 1)
+    assert "boom" in read(log)

@@ -1,0 +1,103 @@
+"""evaluate.py on checkpoints of tiny training runs: sweep, masking, latent analysis, coordination, video."""
+
+import csv
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+import clas_sac
+import evaluate
+import sac_single
+
+TASK = "dual-arm-lift"
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    runs = str(tmp_path_factory.mktemp("runs"))
+    common = dict(env=TASK, total_timesteps=60, batch_size=16, hidden_dim=32, max_episode_steps=20,
+                  eval_frequency=0, save_model=True, runs_dir=runs)
+    single = sac_single.main(sac_single.Args(learning_starts=30, **common))
+    clas = clas_sac.main(clas_sac.Args(warmup_steps=30, model_hidden_dim=32, **common))
+    return [os.path.join(run, "checkpoints", "step_60.pt") for run in (single, clas)]
+
+
+def run(tmp_path, checkpoints, **flags):
+    flags = {"episodes": 2, "max_episode_steps": 25, "out": str(tmp_path / "out"), **flags}
+    return evaluate.main(evaluate.Args(checkpoints=tuple(checkpoints), **flags))
+
+
+def test_sweep_writes_one_row_per_range_and_checkpoint(tmp_path, checkpoints):
+    rows = run(tmp_path, checkpoints, sweep=True, force_ranges=("none", "300,350"))["sweep"]
+    assert [(r["checkpoint"], r["force_range"]) for r in rows] == [
+        ("sac_single", "none"), ("clas_sac", "none"), ("sac_single", "[300, 350]"), ("clas_sac", "[300, 350]")]
+    with open(tmp_path / "out" / "sweep.csv") as f:
+        written = list(csv.DictReader(f))
+    assert len(written) == 4 and all(0.0 <= float(r["success_rate"]) <= 1.0 for r in written)
+    table = (tmp_path / "out" / "sweep.md").read_text()
+    assert "| force range (N) | sac_single | clas_sac |" in table and "| [300, 350] |" in table
+    assert not list((tmp_path / "out").glob("*.tmp"))  # written atomically
+
+
+def test_default_sweep_is_the_papers_eight_ranges():
+    assert [evaluate.range_label(r) for r in evaluate.parse_ranges(())] == [
+        "none", "[0, 50]", "[50, 100]", "[100, 150]", "[150, 200]", "[200, 250]", "[250, 300]", "[300, 350]"]
+
+
+def test_masking_ablation_runs_both_settings(tmp_path, checkpoints):
+    rows = run(tmp_path, checkpoints[1:], mask=True)["mask"]
+    assert [r["shared_latent"] for r in rows] == ["as learned", "zeroed"]
+    assert all(np.isfinite(r["mean_return"]) for r in rows)
+
+
+def test_latent_correlation_matches_an_independent_computation(tmp_path, checkpoints):
+    rows = run(tmp_path, checkpoints[1:], latents=True, max_lag=5)["latents"]
+    trace = np.load(tmp_path / "out" / "latents.npz")
+    latent, height = trace["latent"], trace["pot_height"]
+    assert latent.shape == (25, 7 + 7 + 6) and len(rows) == 6
+    assert (tmp_path / "out" / "latents.png").stat().st_size > 0
+    for row in rows:
+        x = latent[:, row["latent_index"]].astype(np.float64)
+
+        def corr(lag):  # corr(x[t], d[t + lag]) by the textbook formula
+            a, b = (x[: len(x) - lag], height[lag:]) if lag >= 0 else (x[-lag:], height[: len(height) + lag])
+            a, b = a - a.mean(), b - b.mean()
+            return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+        assert row["correlation"] == pytest.approx(corr(row["best_lag"]), abs=1e-9)
+        assert abs(row["correlation"]) >= max(abs(corr(lag)) for lag in range(-5, 6)) - 1e-12
+
+
+def test_coordination_plot_has_a_panel_per_joint_and_arm(tmp_path, checkpoints):
+    panels = run(tmp_path, checkpoints[:1], coordination=True)["coordination_panels"]
+    assert panels == [2 * 7]
+    assert (tmp_path / "out" / "coordination.png").stat().st_size > 10_000
+
+
+def test_video_has_a_frame_per_step(tmp_path, checkpoints):
+    run(tmp_path, checkpoints[:1], video=True)
+    video = cv2.VideoCapture(str(tmp_path / "out" / "episode.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 25
+    video.release()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (dict(env="four-arm-lift", sweep=True), r"for env 'dual-arm-lift', expected 'four-arm-lift'"),
+    (dict(mask=True), r"--mask and --latents are CLAS-only: .* is a sac_single checkpoint"),
+    (dict(latents=True), r"CLAS-only"),
+    (dict(), r"nothing to do"),
+    (dict(sweep=True, force_ranges=("300-350",)), r"'300-350': expected LO,HI"),
+])
+def test_bad_requests_give_one_clear_error(tmp_path, checkpoints, flags, message):
+    with pytest.raises(ValueError, match=message):
+        run(tmp_path, checkpoints[:1], **flags)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_file_that_is_no_checkpoint_is_refused(tmp_path):
+    path = tmp_path / "junk.pt"
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read checkpoint"):
+        run(tmp_path, [str(path)], sweep=True)

@@ -1,0 +1,211 @@
+"""Tests of plot.py on synthetic TensorBoard logs with known values (a few seconds).
+
+    pytest tests/test_plot.py
+"""
+
+import csv
+import math
+import os
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from torch.utils.tensorboard import SummaryWriter
+
+import plot
+
+STEPS = (0, 10_000, 20_000)
+SHAPE = (0, 2, 1)  # the curve rises, then falls: the best step (10k) is not the final one (20k)
+SEEDS = (1, 2, 3)
+# value = OFFSET[task, algo] + 5 * SHAPE[step] + SLOPE[algo] * seed
+OFFSET = {
+    ("dual-arm-lift", "clas_sac"): 10.0, ("dual-arm-lift", "sac_single"): 20.0,
+    ("four-arm-lift", "clas_sac"): 30.0, ("four-arm-lift", "sac_single"): 40.0,
+}
+SLOPE = {"clas_sac": 3.0, "sac_single": 6.0}
+
+
+def read(path):
+    with open(path) as f:
+        return f.read()
+
+
+def write_run(runs_dir, name, scalars, incomplete=False):
+    """A run directory holding one event file with {key: [(step, value), ...]}."""
+    path = os.path.join(runs_dir, name)
+    writer = SummaryWriter(path)
+    for key, points in scalars.items():
+        for step, value in points:
+            writer.add_scalar(key, value, step)
+    writer.close()
+    if incomplete:
+        open(os.path.join(path, "INCOMPLETE"), "w").close()
+    return path
+
+
+def known_value(task, algo, step_index, seed):
+    return OFFSET[task, algo] + 5.0 * SHAPE[step_index] + SLOPE[algo] * seed
+
+
+@pytest.fixture(scope="module")
+def grid_dir(tmp_path_factory):
+    """2 tasks x 2 algorithms x 3 seeds of known eval returns, plus a train key and a loss."""
+    runs_dir = str(tmp_path_factory.mktemp("runs"))
+    for task, algo in OFFSET:
+        for seed in SEEDS:
+            evals = [(step, known_value(task, algo, i, seed)) for i, step in enumerate(STEPS)]
+            write_run(runs_dir, f"{task}__{algo}__{seed}__1700000000", {
+                "eval/episodic_return": evals,
+                "charts/episodic_return": [(step + 7 * seed, value) for step, value in evals],
+                "losses/qf1_loss": [(100, 1.0)],
+            })
+    return runs_dir
+
+
+def test_parse_run_name():
+    assert plot.parse_run_name("dual-arm-lift__clas_sac__3__1700000000") == ("dual-arm-lift", "clas_sac", 3)
+    assert plot.parse_run_name("Pendulum-v1__my__exp__1__1700000000") == ("Pendulum-v1", "my__exp", 1)
+    for bad in ("logs", "dual-arm-lift__clas_sac__x__1700000000", "dual-arm-lift__clas_sac__1", "a____1__2"):
+        assert plot.parse_run_name(bad) is None, bad
+
+
+def test_summary_final_and_best_are_hand_computed_means_and_population_stds(grid_dir):
+    runs, skipped = plot.load_runs(grid_dir, "eval/episodic_return")
+    assert skipped == []
+    curves, dropped = plot.aggregate(runs)
+    assert dropped == []
+    rows = {(r["task"], r["algorithm"]): r for r in plot.summary_table(curves)}
+    assert set(rows) == set(OFFSET)
+    # seeds 1, 2, 3: mean of SLOPE * seed is 2 * SLOPE; population std is SLOPE * sqrt(2/3)
+    # (sqrt(6) for slope 3, sqrt(24) for slope 6; the sample std would be 3 and 6)
+    expected = {  # (final mean at 20k, best mean at 10k, std)
+        ("dual-arm-lift", "clas_sac"): (21.0, 26.0, math.sqrt(6)),
+        ("dual-arm-lift", "sac_single"): (37.0, 42.0, math.sqrt(24)),
+        ("four-arm-lift", "clas_sac"): (41.0, 46.0, math.sqrt(6)),
+        ("four-arm-lift", "sac_single"): (57.0, 62.0, math.sqrt(24)),
+    }
+    for group, (final, best, std) in expected.items():
+        row = rows[group]
+        assert row["seeds"] == 3 and row["align"] == "common"
+        assert (row["final_step"], row["best_step"]) == (20_000, 10_000)
+        assert row["final_mean"] == pytest.approx(final) and row["final_std"] == pytest.approx(std)
+        assert row["best_mean"] == pytest.approx(best) and row["best_std"] == pytest.approx(std)
+
+
+def test_main_writes_png_pdf_and_summary_files_atomically(grid_dir, tmp_path, capsys):
+    out = str(tmp_path / "figures" / "rewards")  # a folder that does not exist yet
+    rows = plot.main(plot.Args(grid_dir, out=out))
+    with open(f"{out}.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    with open(f"{out}.pdf", "rb") as f:
+        assert f.read(5) == b"%PDF-"
+    assert os.path.getsize(f"{out}.png") > 1000 and os.path.getsize(f"{out}.pdf") > 1000
+    # nothing but the four outputs: no temporary file left behind
+    assert sorted(os.listdir(tmp_path / "figures")) == [
+        "rewards.pdf", "rewards.png", "rewards_summary.csv", "rewards_summary.md"]
+    with open(f"{out}_summary.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [(r["task"], r["algorithm"], int(r["seeds"])) for r in table] == [(t, a, 3) for t, a in sorted(OFFSET)]
+    assert float(table[0]["final_mean"]) == pytest.approx(21.0) and float(table[0]["best_std"]) == pytest.approx(math.sqrt(6))
+    markdown = read(f"{out}_summary.md")
+    assert "| dual-arm-lift | clas_sac | 3 | 21 ± 2.45 | 20000 | 26 ± 2.45 | 10000 | common |" in markdown
+    assert markdown in capsys.readouterr().out  # the same table is printed
+    assert len(rows) == 4
+
+
+def test_default_output_goes_into_the_runs_dir(tmp_path):
+    write_run(str(tmp_path), "Pendulum-v1__sac_single__1__1700000000", {"eval/episodic_return": [(0, 1.0), (10, 2.0)]})
+    plot.main(plot.Args(str(tmp_path)))
+    assert os.path.getsize(tmp_path / "rewards.png") > 0 and os.path.getsize(tmp_path / "rewards.pdf") > 0
+
+
+def test_figure_has_a_panel_per_task_and_a_line_per_algorithm_with_its_seed_count(grid_dir, tmp_path):
+    runs, _ = plot.load_runs(grid_dir, "eval/episodic_return")
+    curves, _ = plot.aggregate(runs)
+    fig = plot.plot(curves, "eval/episodic_return", str(tmp_path / "fig"), spread="minmax")
+    try:
+        assert [ax.get_title() for ax in fig.axes] == ["dual-arm-lift", "four-arm-lift"]
+        for ax in fig.axes:
+            assert [t.get_text() for t in ax.get_legend().get_texts()] == ["clas_sac (3 seeds)", "sac_single (3 seeds)"]
+            assert ax.get_xlabel() == "environment steps"
+            np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), curves[ax.get_title(), "clas_sac"].mean)
+        assert fig.axes[0].get_ylabel() == "eval/episodic_return"
+    finally:
+        plt.close(fig)
+
+
+def test_incomplete_and_unparseable_runs_are_skipped_and_reported(tmp_path, capsys):
+    runs_dir = str(tmp_path)
+    for seed in (1, 2):
+        write_run(runs_dir, f"dual-arm-lift__sac_single__{seed}__1700000000", {"eval/episodic_return": [(0, float(seed))]})
+    write_run(runs_dir, "dual-arm-lift__sac_single__3__1700000000", {"eval/episodic_return": [(0, 100.0)]}, incomplete=True)
+    write_run(runs_dir, "my-own-run", {"eval/episodic_return": [(0, 100.0)]})
+    os.makedirs(os.path.join(runs_dir, "logs"))  # benchmark.py's log folder: not a run, no message
+
+    rows = plot.main(plot.Args(runs_dir, out=str(tmp_path / "out")))
+    printed = capsys.readouterr().out
+    assert "skipped dual-arm-lift__sac_single__3__1700000000: INCOMPLETE" in printed
+    assert "skipped my-own-run: name is not" in printed
+    assert "skipped logs" not in printed
+    assert (rows[0]["seeds"], rows[0]["final_mean"]) == (2, pytest.approx(1.5))
+
+    rows = plot.main(plot.Args(runs_dir, out=str(tmp_path / "out"), include_incomplete=True))
+    assert (rows[0]["seeds"], rows[0]["final_mean"]) == (3, pytest.approx((1 + 2 + 100) / 3))
+
+
+def test_missing_key_is_an_error_naming_the_keys_that_exist(grid_dir, tmp_path):
+    with pytest.raises(SystemExit, match="no run logged 'eval/success_rate'") as error:
+        plot.main(plot.Args(grid_dir, key="eval/success_rate", out=str(tmp_path / "out")))
+    assert "charts/episodic_return, eval/episodic_return, losses/qf1_loss" in str(error.value)
+    assert not os.listdir(tmp_path)  # nothing written
+
+
+def test_missing_or_empty_runs_dir_is_an_error(tmp_path):
+    with pytest.raises(SystemExit, match="does not exist"):
+        plot.main(plot.Args(str(tmp_path / "nope")))
+    with pytest.raises(SystemExit, match="no usable run directories"):
+        plot.main(plot.Args(str(tmp_path)))
+
+
+def test_common_alignment_keeps_only_steps_every_seed_logged():
+    series = [
+        (np.array([0, 10, 20, 30]), np.array([0.0, 1.0, 2.0, 3.0])),  # ran longer
+        (np.array([0, 5, 10, 20]), np.array([4.0, 9.0, 5.0, 6.0])),  # logged an extra step
+    ]
+    steps, values, used = plot.align_seeds(series, "auto")
+    assert used == "interp"  # an extra step inside the shared range: not a fixed interval
+    steps, values, used = plot.align_seeds(series, "common")
+    np.testing.assert_array_equal(steps, [0, 10, 20])
+    np.testing.assert_array_equal(values, [[0.0, 1.0, 2.0], [4.0, 5.0, 6.0]])
+    # without the extra step, auto picks common: a longer seed is cut to the shared range
+    series[1] = (np.array([0, 10, 20]), np.array([4.0, 5.0, 6.0]))
+    steps, values, used = plot.align_seeds(series, "auto")
+    assert used == "common"
+    np.testing.assert_array_equal(steps, [0, 10, 20])
+
+
+def test_interpolation_covers_only_the_range_all_seeds_cover():
+    # two seeds of value = step / 100 logged at irregular, different steps
+    first = np.array([3, 250, 611, 1000])
+    second = np.array([40, 333, 900, 1200])
+    series = [(first, first / 100), (second, second / 100 + 1.0)]
+    steps, values, used = plot.align_seeds(series, "interp", grid_points=5)
+    assert used == "interp"
+    np.testing.assert_array_equal(steps, [40, 280, 520, 760, 1000])
+    np.testing.assert_allclose(values.mean(axis=0), steps / 100 + 0.5)
+    np.testing.assert_allclose(values.std(axis=0), 0.5)
+
+
+def test_smoothing_is_a_trailing_moving_average():
+    np.testing.assert_allclose(plot.smooth_values(np.array([1.0, 2.0, 3.0, 4.0]), 2), [1.0, 1.5, 2.5, 3.5])
+    np.testing.assert_allclose(plot.smooth_values(np.array([3.0, 0.0, 6.0, 3.0]), 3), [3.0, 1.5, 3.0, 3.0])
+    np.testing.assert_array_equal(plot.smooth_values(np.array([1.0, 5.0]), 1), [1.0, 5.0])
+
+
+def test_smoothed_irregular_train_returns_end_to_end(grid_dir, tmp_path):
+    # charts/episodic_return was logged 7 * seed steps after each eval: auto switches to interpolation
+    rows = plot.main(plot.Args(grid_dir, key="charts/episodic_return", smooth=2, out=str(tmp_path / "train")))
+    row = rows[0]
+    assert row["align"] == "interp" and row["seeds"] == 3
+    assert row["final_step"] == 20_007  # the last step all three seeds cover (seed 1 stops there)
+    assert os.path.getsize(tmp_path / "train.png") > 0
