@@ -293,3 +293,12 @@ def test_pendulum_learns(tmp_path):
     final_step, final_return = scalars(run_dir)["eval/episodic_return"][-1]
     assert final_step == 20_000
     assert final_return > -250
+
+
+def test_capture_video_on_a_project_task(tmp_path):
+    pytest.importorskip("moviepy", reason="RecordVideo needs moviepy")
+    args = tiny_args(tmp_path, env="dual-arm-lift", total_timesteps=40, learning_starts=20, batch_size=16,
+                     max_episode_steps=20, eval_frequency=40, eval_episodes=1, capture_video=True)
+    run_dir = sac_single.main(args)  # robosuite renders offscreen through EGL
+    assert os.listdir(os.path.join(run_dir, "videos")) == ["eval-step-40.mp4"]
+    assert os.path.getsize(os.path.join(run_dir, "videos", "eval-step-40.mp4")) > 1000
