@@ -263,6 +263,10 @@ class Policy(nn.Module):
             means.append(mean)
         return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
 
+    def get_mean_action(self, obs):
+        """The mean latent action of every policy, drawing no noise from any random stream."""
+        return torch.cat([torch.tanh(actor(obs[:, index])[0]) for actor, index in zip(self.actors, self.latent.policy_obs)], 1)
+
 
 class SharedNoise:
     """The random stream every agent's copy of pi_c samples from while exploring: a generator seeded
@@ -447,8 +451,7 @@ class ReplayBuffer:
 def act(policy, model, obs, mask_shared_latent=False, shared_noise=None, deterministic=False):
     """Latent actions of all agents and their decoded joint action u, for a batch of observations.
     With `mask_shared_latent`, v_c is replaced by zeros before decoding (the paper's ablation)."""
-    v, _, v_mean = policy.get_action(obs, shared_noise)
-    v = v_mean if deterministic else v
+    v = policy.get_mean_action(obs) if deterministic else policy.get_action(obs, shared_noise)[0]
     if mask_shared_latent:
         v = v.clone()
         v[:, model.latent.shared_latent] = 0.0

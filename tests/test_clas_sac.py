@@ -237,3 +237,12 @@ def test_checkpoint_of_another_algorithm_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"written by 'sac_single', expected 'clas_sac'"):
         clas_sac.main(tiny_args(tmp_path, resume=str(path)))
     assert not (tmp_path / "runs").exists()
+
+
+def test_evaluation_does_not_change_training(tmp_path):
+    # the mean latent action draws no noise: evaluating leaves every training stream untouched
+    without_eval = scalars(clas_sac.main(tiny_args(tmp_path / "a")))
+    with_eval = scalars(clas_sac.main(tiny_args(tmp_path / "b", eval_frequency=60)))
+    assert "eval/episodic_return" in with_eval
+    del with_eval["eval/episodic_return"], with_eval["eval/success_rate"]
+    assert with_eval == without_eval
