@@ -140,6 +140,8 @@ class Args:
     """the learning rate of the latent action model (encoder, decoders, prior)"""
     kl_weight: float = 1.0
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
+    decoder_std: float | None = 0.1
+    """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
     mask_shared_latent: bool = False
     """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
     save_latents: bool = False
@@ -356,9 +358,10 @@ class LatentActionModel(nn.Module):
     prior p_psi(v | o): one factor per policy, on that policy's observation, two hidden layers.
     """
 
-    def __init__(self, latent, obs_dim, act_dim, hidden_dim=256, prior_hidden_dim=256):
+    def __init__(self, latent, obs_dim, act_dim, hidden_dim=256, prior_hidden_dim=256, decoder_std=None):
         super().__init__()
         self.latent = latent
+        self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
         self.encoder = GaussianMLP(obs_dim + act_dim, latent.latent_dim, hidden_dim, 3)
         self.decoders = nn.ModuleList(
             GaussianMLP(len(o) + len(v), s.stop - s.start, hidden_dim, 3)
@@ -372,7 +375,10 @@ class LatentActionModel(nn.Module):
         """Pre-tanh mean and log-std of the joint action u, agents' parts in action order."""
         parts = [decoder(torch.cat([obs[:, o], v[:, lat]], 1))
                  for decoder, o, lat in zip(self.decoders, self.latent.decoder_obs, self.latent.decoder_latent)]
-        return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+        mean, log_std = torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+        if self.decoder_log_std is not None:  # --decoder-std: a fixed likelihood width, see Args
+            log_std = torch.full_like(mean, self.decoder_log_std)
+        return mean, log_std
 
     def decode_mean(self, obs, v):
         """The action executed for latent action v: each decoder's mean action."""
@@ -499,7 +505,7 @@ def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False
     latent = LatentLayout(env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"])
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy, model = Policy(latent, args["hidden_dim"]).to(device), LatentActionModel(
-        latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"]).to(device)
+        latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"], args["decoder_std"]).to(device)
     policy.load_state_dict(checkpoint["policy"])
     model.load_state_dict(checkpoint["model"])
 
@@ -531,7 +537,7 @@ def check_args(args):
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
     for name in ("policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
-                 "model_hidden_dim", "latent_agent_dim", "latent_shared_dim"):
+                 "model_hidden_dim", "latent_agent_dim", "latent_shared_dim", "decoder_std"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.eval_frequency < 0:
@@ -556,7 +562,7 @@ def save_checkpoint(path, checkpoint):
 
 
 def load_checkpoint(path, env_id=None, device="cpu"):
-    """Load a sac_single checkpoint with `weights_only=True`; ValueError if it is not one, or is for another task."""
+    """Load a clas_sac checkpoint with `weights_only=True`; ValueError if it is not one, or is for another task."""
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
     except Exception as error:
@@ -642,7 +648,7 @@ def main(args: Args) -> str:
     latent = LatentLayout(env.unwrapped.layout, args.observability, args.latent_agent_dim, args.latent_shared_dim)
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy = Policy(latent, args.hidden_dim).to(device)
-    model = LatentActionModel(latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim).to(device)
+    model = LatentActionModel(latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim, args.decoder_std).to(device)
     shared_noise = SharedNoise(episode_seed(args.seed, 2, 0), device)  # stream 2: the agents' common noise
     qf1 = SoftQNetwork(env, args.hidden_dim).to(device)
     qf2 = SoftQNetwork(env, args.hidden_dim).to(device)

@@ -43,10 +43,11 @@ def scalars(run_dir, without=("charts/SPS",)):
     }
 
 
-def modules(observability="partial", seed=0, hidden=32):
+def modules(observability="partial", seed=0, hidden=32, decoder_std=clas_sac.Args.decoder_std):
     torch.manual_seed(seed)
     latent = clas_sac.LatentLayout(LAYOUT, observability)
-    return latent, clas_sac.Policy(latent, hidden), clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, hidden, hidden)
+    model = clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, hidden, hidden, decoder_std)
+    return latent, clas_sac.Policy(latent, hidden), model
 
 
 def test_latent_layout_partial_and_full():
@@ -105,7 +106,27 @@ def test_latent_model_learns_actions_generated_from_a_low_dimensional_variable(o
         optimizer.step()
     after = mse()
     print(f"reconstruction MSE {before:.4f} -> {after:.4f} ({before / after:.0f}x)")
-    assert after < before / 10, (before, after)  # measured: 0.37 -> 0.009 (42x) partial, 0.41 -> 0.021 (20x) full
+    assert after < before / 10, (before, after)  # measured: 0.39 -> 0.003 (115x) partial, 0.41 -> 0.008 (52x) full
+
+
+def test_latent_model_reconstructs_the_warm_ups_uniform_actions():
+    # Warm-up data: actions independent of everything. With the default fixed decoder std the
+    # latent must carry them; MSE 1/3 is what a decoder ignoring v gets (the variance of U(-1, 1)).
+    _, _, model = modules(hidden=64)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    rng = torch.Generator().manual_seed(0)
+    for _ in range(800):
+        obs, actions = torch.randn(256, OBS_DIM, generator=rng), torch.rand(256, ACT_DIM, generator=rng) * 2 - 1
+        reconstruction, kl, _ = model.elbo_terms(obs, actions)
+        optimizer.zero_grad()
+        (-(reconstruction - kl).mean()).backward()
+        optimizer.step()
+    with torch.no_grad():
+        obs, actions = torch.randn(2048, OBS_DIM, generator=rng), torch.rand(2048, ACT_DIM, generator=rng) * 2 - 1
+        reconstruction, kl, decoded = model.elbo_terms(obs, actions)
+    mse = torch.nn.functional.mse_loss(decoded, actions).item()
+    print(f"uniform actions: reconstruction MSE {mse:.4f}, KL {kl.mean():.1f} nats")
+    assert mse < 1 / 30 and kl.mean() > 1.0  # measured 0.015 and 12.8 nats: v is used, not collapsed onto the prior
 
 
 def test_decoders_get_gradient_from_the_actor_loss_and_the_encoder_does_not():

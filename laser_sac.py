@@ -1,0 +1,839 @@
+"""LASER: one SAC agent over all robots, acting in a learned latent action space.
+
+The LASER baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action
+Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines": "a latent action
+space on top of a single agent controlling all robots", after LASER (Allshire et al. 2021,
+"LASER: Learning a Latent Action Space for Efficient Reinforcement Learning", arXiv:2103.15793).
+A conditional VAE over the joint action u given the full observation o, the latent action model,
+is trained on replay data with the ELBO
+
+    E_q[log p_theta(u | o, v)] - KL(q_phi(v | o, u) || p_psi(v | o))
+
+with an encoder q_phi(v | o, u), ONE decoder p_theta(u | o, v) over the whole action and a
+policy-like prior p_psi(v | o). One policy pi(v | o) on the full observation acts in latent
+space; every distribution is a tanh-squashed Gaussian. The latent model is clas_sac.py's, with
+the multi-agent structure taken out: `diff clas_sac.py laser_sac.py` shows what CLAS adds (the
+latent split into v_1..v_N and v_c, one decoder per agent on its own observation, decentralized
+policies). LASER is clas_sac.py --observability full with one decoder instead of one per agent.
+
+The first `--warmup-steps` environment steps take uniformly random actions and train only the
+latent action model, as in CLAS. Then the policy acts in latent space, the decoder maps its
+latent action to the joint action, and SAC trains the policy against a twin critic Q(o, u) on
+the original actions; the actor loss backpropagates through the decoder (as CLAS's does), and
+the latent model keeps training on replay data. The replay buffer stores the original actions
+u: latent actions would go stale as the decoder changes. The SAC skeleton is sac_single.py's,
+line for line.
+
+    python laser_sac.py --env four-arm-lift --seed 1
+    python laser_sac.py --env Pendulum-v1 --warmup-steps 2000 --total-timesteps 20000   # any Box env
+
+What is kept of LASER (Allshire et al. 2021): a latent action space learned by a variational
+encoder-decoder conditioned on the state, from the agent's own online data, with RL in that
+latent space. The KL is to the learned, observation-conditioned prior p(v | o) of CLAS's ELBO
+(`--kl-weight` scales it, as a beta-VAE would), so that LASER and CLAS share one latent model.
+LASER's latent dynamics-consistency term is a flag, `--dynamics-weight` (default 0: the CLAS
+paper describes LASER without it): a network predicts the next observation from (o, v) (as
+o + f(o, v)), and its mean squared error, weighted, is added to the model's loss, so the encoder
+must also encode the action's effect. Left out: LASER's learning from offline expert data and
+its transfer across task instances; the latent space here is learned from the warm-up's uniform
+actions and the replay buffer, as CLAS's is.
+
+The latent size `--latent-dim` defaults to the joint action size: warm-up actions are
+independent uniform noise, which a smaller latent cannot reconstruct (clas_sac.py's default under
+full observability). The model works on the action rescaled to [-1, 1] (the project's tasks'
+range already; a gymnasium box may differ), and decodes back into the action box.
+
+Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first episode
+end after every `--save-interval` steps and at the end, holding every module (policy, critics
+and targets, encoder, decoder, prior, dynamics model), every optimizer, the temperature, the
+counters, the RNG states and, with `--save-buffer`, the replay buffer; `--resume` continues
+exactly; a run directory holding `INCOMPLETE` is not a finished result.
+"""
+
+import os
+import random
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs  # registers the project's tasks (envs.TASK_IDS) as gymnasium ids
+
+ALGORITHM = "laser_sac"
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.use_deterministic_algorithms(True)`: same seed and flags, same numbers (on CPU)"""
+    cuda: bool = True
+    """if toggled, cuda will be enabled by default"""
+    torch_threads: int = 1
+    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
+    wandb_project_name: str = "clas"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    runs_dir: str = "runs"
+    """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
+    save_model: bool = False
+    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    save_interval: int = 100_000
+    """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
+    save_buffer: bool = False
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    resume: str | None = None
+    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+
+    # Algorithm specific arguments
+    env: str = "dual-arm-peg-in-hole"
+    """the task: one of envs.TASK_IDS, or any registered gymnasium id with a bounded Box action space (e.g. Pendulum-v1)"""
+    max_episode_steps: int | None = None
+    """override the task's time limit (None: the task's own, 500 steps for the project's tasks); for quick tests"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of the experiment"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size (Haarnoja et al. 2018, Table 1: 1e6)"""
+    gamma: float = 0.99
+    """the discount factor gamma (Haarnoja et al. 2018, Table 1)"""
+    tau: float = 0.005
+    """target smoothing coefficient (Haarnoja et al. 2018, Table 1)"""
+    batch_size: int = 256
+    """the batch size of samples from the replay memory (Haarnoja et al. 2018, Table 1)"""
+    warmup_steps: int = 100_000
+    """uniformly random actions for this many steps, training only the latent action model (the CLAS paper: 100k)"""
+    policy_lr: float = 3e-4
+    """the learning rate of the policy network optimizer (Haarnoja et al. 2018, Table 1)"""
+    q_lr: float = 3e-4
+    """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed, then that many updates at once: CleanRL's default)"""
+    target_network_frequency: int = 1
+    """the frequency of updates for the target networks (Haarnoja et al. 2018, Table 1)"""
+    alpha: float = 0.2
+    """entropy regularization coefficient (used only without --autotune)"""
+    autotune: bool = True
+    """automatic tuning of the entropy coefficient, target entropy -dim(v) (Haarnoja et al. 2018, Sec. 5)"""
+    hidden_dim: int = 256
+    """units in each of the two hidden layers of policy, critics and prior (the paper: two hidden layers)"""
+    eval_frequency: int = 10_000
+    """evaluate the mean action every this many steps (0: never)"""
+    eval_episodes: int = 10
+    """episodes per evaluation (the paper: 10)"""
+
+    # LASER: the latent action model
+    latent_dim: int | None = None
+    """size of the latent action v; None: the joint action size, so the decoder can reproduce the warm-up's uniform actions"""
+    model_hidden_dim: int = 256
+    """units in each of the three hidden layers of encoder, decoder and dynamics model (the paper: three hidden layers)"""
+    model_lr: float = 3e-4
+    """the learning rate of the latent action model (encoder, decoder, prior, dynamics model)"""
+    kl_weight: float = 1.0
+    """weight of the KL term of the ELBO (1: the paper's ELBO)"""
+    decoder_std: float | None = 0.1
+    """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
+    dynamics_weight: float = 0.0
+    """weight of LASER's latent dynamics term, the MSE of o' predicted from (o, v) (0: off, no dynamics model; Allshire et al. 2021 use it)"""
+    save_latents: bool = False
+    """write the first evaluation episode's observations, latent and decoded actions to `{run_dir}/latents/step_{N}.npz`"""
+
+
+# Flags that may differ between a run and its resumption: they do not change the numbers.
+RESUME_MAY_CHANGE = {
+    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
+    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
+    "total_timesteps", "save_latents",
+}
+
+
+def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_steps=None):
+    """One environment (not a thunk: there is no vector env), with episode statistics.
+
+    With `capture_video` the env renders rgb_array frames and is wrapped (outermost) in
+    RecordVideo, which `evaluate` starts and stops; if rendering or moviepy is unavailable,
+    it warns once and returns the env without video rather than failing mid-run.
+    """
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    if capture_video:
+        env = None
+        try:
+            env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, render_mode="rgb_array", **kwargs))
+            env.reset(seed=seed)
+            frame = env.render()  # fail now, not at the first evaluation
+            if not isinstance(frame, np.ndarray):
+                raise RuntimeError(f"render() returned {type(frame).__name__}, not an rgb_array frame")
+            env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: False)
+            env.action_space.seed(seed)
+            return env
+        except Exception as error:
+            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            if env is not None:
+                env.close()
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
+    env.action_space.seed(seed)
+    return env
+
+
+def episode_seed(seed, stream, episode):
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 2 shared noise, episode index)."""
+    return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
+
+
+# ALGO LOGIC: initialize agent here:
+class SoftQNetwork(nn.Module):
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        obs_dim = int(np.prod(env.observation_space.shape))
+        act_dim = int(np.prod(env.action_space.shape))
+        self.fc1 = nn.Linear(obs_dim + act_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, 1)
+
+    def forward(self, x, a):
+        x = torch.cat([x, a], 1)
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        return self.fc3(x)
+
+
+LOG_STD_MAX = 2
+LOG_STD_MIN = -5
+
+
+class Actor(nn.Module):
+    """The latent policy pi(v | o): a tanh-Gaussian over (-1, 1)^dim(v), the latent's range."""
+
+    def __init__(self, obs_dim, latent_dim, hidden_dim=256):
+        super().__init__()
+        self.fc1 = nn.Linear(obs_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc_mean = nn.Linear(hidden_dim, latent_dim)
+        self.fc_logstd = nn.Linear(hidden_dim, latent_dim)
+
+    def forward(self, x):
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        mean = self.fc_mean(x)
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # soft clamp (SpinUp, D. Yarats)
+        return mean, log_std
+
+    def get_action(self, x):
+        """(sampled latent action, its log-probability, mean latent action); the sample is reparameterised."""
+        mean, log_std = self(x)
+        std = log_std.exp()
+        x_t = mean + std * torch.randn(mean.shape, device=mean.device)  # reparameterization
+        y_t = torch.tanh(x_t)
+        # change of variables through tanh (Haarnoja et al. 2018, Appendix C)
+        log_prob = torch.distributions.Normal(mean, std).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
+        log_prob = log_prob.sum(1, keepdim=True)
+        return y_t, log_prob, torch.tanh(mean)
+
+    def get_mean_action(self, x):
+        """The deterministic (mean) latent action of get_action, drawing no noise from torch's RNG."""
+        mean, _ = self(x)
+        return torch.tanh(mean)
+
+
+# LASER: the latent action model (CLAS paper Method, "Central Latent Action Spaces", without the agents)
+ATANH_EPS = 1e-4  # actions are clamped to |u| <= 1 - eps before atanh: a uniform action can be exactly +-1
+
+
+def mlp(in_dim, out_dim, hidden_dim, hidden_layers):
+    layers, dim = [], in_dim
+    for _ in range(hidden_layers):
+        layers += [nn.Linear(dim, hidden_dim), nn.ReLU()]
+        dim = hidden_dim
+    return nn.Sequential(*layers, nn.Linear(dim, out_dim))
+
+
+class GaussianMLP(nn.Module):
+    """An MLP giving the pre-tanh mean and log-std of a tanh-Gaussian (log-std soft-clamped like Actor's)."""
+
+    def __init__(self, in_dim, out_dim, hidden_dim, hidden_layers):
+        super().__init__()
+        self.net = mlp(in_dim, 2 * out_dim, hidden_dim, hidden_layers)
+
+    def forward(self, x):
+        mean, log_std = self.net(x).chunk(2, dim=-1)
+        return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+
+
+def tanh_gaussian_log_prob(y, mean, log_std):
+    """log density of y = tanh(x), x ~ N(mean, std), summed over the last dimension."""
+    y = y.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS)
+    x = torch.atanh(y)
+    return (torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(1 - y.pow(2))).sum(-1)
+
+
+def gaussian_kl(mean_q, log_std_q, mean_p, log_std_p):
+    """KL(N(mean_q, std_q) || N(mean_p, std_p)) in closed form, summed over the last dimension. It is
+    also the KL between the two tanh-Gaussians: KL is invariant under the same bijection of both."""
+    var_q, var_p = (2 * log_std_q).exp(), (2 * log_std_p).exp()
+    return (log_std_p - log_std_q + (var_q + (mean_q - mean_p).pow(2)) / (2 * var_p) - 0.5).sum(-1)
+
+
+class LatentActionModel(nn.Module):
+    """Conditional VAE over the joint action u given the observation o (CLAS paper eq. elbo_posg).
+
+    encoder q_phi(v | o, u): the observation and the whole action, three hidden layers;
+    decoder p_theta(u | o, v): one over the whole action, three hidden layers;
+    prior p_psi(v | o): two hidden layers; with `dynamics`, LASER's latent dynamics model
+    o' = o + f(o, v), three hidden layers. It models the action rescaled from its box to [-1, 1].
+    """
+
+    def __init__(self, obs_dim, action_space, latent_dim, hidden_dim=256, prior_hidden_dim=256, dynamics=False,
+                 decoder_std=None):
+        super().__init__()
+        self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
+        act_dim = int(np.prod(action_space.shape))
+        self.encoder = GaussianMLP(obs_dim + act_dim, latent_dim, hidden_dim, 3)
+        self.decoder = GaussianMLP(obs_dim + latent_dim, act_dim, hidden_dim, 3)
+        self.prior = GaussianMLP(obs_dim, latent_dim, prior_hidden_dim, 2)
+        self.dynamics = mlp(obs_dim + latent_dim, obs_dim, hidden_dim, 3) if dynamics else None
+        high, low = action_space.high, action_space.low
+        self.register_buffer("action_scale", torch.tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
+
+    def decode(self, obs, v):
+        """Pre-tanh mean and log-std of the action, in [-1, 1] after tanh."""
+        mean, log_std = self.decoder(torch.cat([obs, v], 1))
+        if self.decoder_log_std is not None:  # --decoder-std: a fixed likelihood width, see Args
+            log_std = torch.full_like(mean, self.decoder_log_std)
+        return mean, log_std
+
+    def decode_mean(self, obs, v):
+        """The action executed for latent action v: the decoder's mean action, in the action box."""
+        return torch.tanh(self.decode(obs, v)[0]) * self.action_scale + self.action_bias
+
+    def elbo_terms(self, obs, actions):
+        """Per sample: reconstruction log-likelihood E_q[log p(u | o, v)] (one reparameterised sample),
+        KL(q(v | o, u) || p(v | o)) in closed form, the decoded mean action (in the action box), and v."""
+        u = (actions - self.action_bias) / self.action_scale  # to [-1, 1]
+        mean_q, log_std_q = self.encoder(torch.cat([obs, u], 1))
+        v = torch.tanh(mean_q + log_std_q.exp() * torch.randn_like(mean_q))
+        mean_u, log_std_u = self.decode(obs, v)
+        reconstruction = tanh_gaussian_log_prob(u, mean_u, log_std_u)
+        kl = gaussian_kl(mean_q, log_std_q, *self.prior(obs))
+        return reconstruction, kl, torch.tanh(mean_u) * self.action_scale + self.action_bias, v
+
+    def predict_next_obs(self, obs, v):
+        """LASER's latent dynamics: the next observation predicted from o and the latent action v."""
+        return obs + self.dynamics(torch.cat([obs, v], 1))
+
+
+class ReplayBufferSamples(NamedTuple):
+    observations: torch.Tensor
+    actions: torch.Tensor
+    next_observations: torch.Tensor
+    terminations: torch.Tensor
+    rewards: torch.Tensor
+
+
+class ReplayBuffer:
+    """FIFO of transitions, kept as tensors on `device` so that sampling copies nothing from the host."""
+
+    def __init__(self, buffer_size, obs_dim, act_dim, device):
+        self.buffer_size, self.device = buffer_size, device
+        self.observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
+        self.next_observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
+        self.actions = torch.zeros((buffer_size, act_dim), dtype=torch.float32, device=device)
+        self.rewards = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
+        # 1 only for a true terminal state; a time-limit truncation stores 0 and is bootstrapped through
+        self.terminations = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
+        self.pos, self.full = 0, False
+
+    @property
+    def size(self):
+        return self.buffer_size if self.full else self.pos
+
+    def add(self, obs, next_obs, action, reward, termination):
+        self.observations[self.pos] = torch.as_tensor(obs, dtype=torch.float32)
+        self.next_observations[self.pos] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.actions[self.pos] = torch.as_tensor(action, dtype=torch.float32)
+        self.rewards[self.pos] = float(reward)
+        self.terminations[self.pos] = float(termination)
+        self.pos = (self.pos + 1) % self.buffer_size
+        self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size):
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device)  # with replacement, as SB3/CleanRL
+        return ReplayBufferSamples(
+            self.observations[idx], self.actions[idx], self.next_observations[idx], self.terminations[idx], self.rewards[idx]
+        )
+
+    def state_dict(self):
+        n = self.size
+        return {
+            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+        }
+
+    def load_state_dict(self, state):
+        n = state["observations"].shape[0]
+        for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
+            getattr(self, name)[:n] = state[name].to(self.device)
+        self.pos, self.full = state["pos"], state["full"]
+
+
+def act(policy, model, obs, deterministic=False):
+    """Latent action and its decoded action u, for a batch of observations."""
+    v = policy.get_mean_action(obs) if deterministic else policy.get_action(obs)[0]
+    return v, model.decode_mean(obs, v)
+
+
+def evaluate(policy, model, env, num_episodes, seed, device, video_name=None, record=False):
+    """Mean return of the mean latent action over `num_episodes` seeded episodes, and the success rate
+    (mean of info["success"] at each episode's last step; None if the env does not report it).
+    The same episode seeds are used at every evaluation, so the curve compares like with like.
+    With `record`, also the first episode's arrays: observations, latent actions, actions, rewards."""
+    returns, successes, trace = [], [], None
+    for episode in range(num_episodes):
+        obs, info = env.reset(seed=episode_seed(seed, 1, episode))
+        recording = video_name is not None and episode == 0 and isinstance(env, gym.wrappers.RecordVideo)
+        if recording:
+            env.start_recording(video_name)
+        steps = {"obs": [], "latent": [], "action": [], "reward": []}
+        episodic_return, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
+                v, action = act(policy, model, obs_t, deterministic=True)
+            next_obs, reward, terminated, truncated, info = env.step(action[0].cpu().numpy())
+            if record and episode == 0:
+                for key, value in zip(steps, (obs, v[0].cpu().numpy(), action[0].cpu().numpy(), reward)):
+                    steps[key].append(value)
+            obs = next_obs
+            episodic_return += float(reward)
+            done = terminated or truncated
+        if recording:
+            env.stop_recording()
+        if record and episode == 0:
+            trace = {key: np.array(value) for key, value in steps.items()}
+        returns.append(episodic_return)
+        if "success" in info:
+            successes.append(float(info["success"]))
+    result = float(np.mean(returns)), (float(np.mean(successes)) if successes else None)
+    return (*result, trace) if record else result
+
+
+def deterministic_policy(checkpoint, env, device="cpu"):
+    """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (action, latent action v)."""
+    args = checkpoint["args"]
+    obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    latent_dim = args["latent_dim"] or act_dim
+    policy, model = Actor(obs_dim, latent_dim, args["hidden_dim"]).to(device), LatentActionModel(
+        obs_dim, env.action_space, latent_dim, args["model_hidden_dim"], args["hidden_dim"], args["dynamics_weight"] > 0,
+        args["decoder_std"]).to(device)
+    policy.load_state_dict(checkpoint["policy"])
+    model.load_state_dict(checkpoint["model"])
+
+    def step(obs):
+        with torch.no_grad():
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
+            v, action = act(policy, model, obs_t, deterministic=True)
+        return action[0].cpu().numpy(), v[0].cpu().numpy()
+
+    return step
+
+
+def check_args(args):
+    """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
+    if args.env not in gym.registry:
+        raise ValueError(
+            f"unknown --env {args.env!r}: use one of the project's tasks {', '.join(envs.TASK_IDS)}, "
+            "or any registered gymnasium id (e.g. Pendulum-v1)"
+        )
+    if args.total_timesteps <= 0:
+        raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
+    if not 0 <= args.warmup_steps < args.total_timesteps:
+        raise ValueError(
+            f"--warmup-steps must be in [0, --total-timesteps={args.total_timesteps}), got {args.warmup_steps}: "
+            "otherwise the policies would never be trained"
+        )
+    if args.batch_size <= 0:
+        raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
+    if args.buffer_size < args.batch_size:
+        raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
+    for name in ("policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
+                 "model_hidden_dim", "latent_dim", "decoder_std"):
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.eval_frequency < 0:
+        raise ValueError(f"--eval-frequency must be >= 0 (0: no evaluation), got {args.eval_frequency}")
+    if args.max_episode_steps is not None and args.max_episode_steps <= 0:
+        raise ValueError(f"--max-episode-steps must be positive, got {args.max_episode_steps}")
+    if not (0.0 <= args.gamma <= 1.0 and 0.0 < args.tau <= 1.0):
+        raise ValueError(f"need 0 <= --gamma <= 1 and 0 < --tau <= 1, got gamma={args.gamma}, tau={args.tau}")
+    if args.save_buffer and not args.save_model:
+        raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
+    if args.kl_weight < 0 or args.dynamics_weight < 0 or args.model_lr <= 0:
+        raise ValueError(
+            f"need --kl-weight >= 0, --dynamics-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.dynamics_weight}, {args.model_lr}"
+        )
+
+
+def save_checkpoint(path, checkpoint):
+    """Write atomically (temporary file, then rename): a run killed while saving leaves no corrupt checkpoint."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    torch.save(checkpoint, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path, env_id=None, device="cpu"):
+    """Load a laser_sac checkpoint with `weights_only=True`; ValueError if it is not one, or is for another task."""
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:
+        raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
+    if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
+        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+    if checkpoint["algorithm"] != ALGORITHM:
+        raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
+    if checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path!r} has format {checkpoint.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    if env_id is not None and checkpoint["env_id"] != env_id:
+        raise ValueError(f"checkpoint {path!r} is for env {checkpoint['env_id']!r}, expected {env_id!r}")
+    return checkpoint
+
+
+def get_rng_state(env):
+    """Every RNG the training draws from, as tensors, lists and ints (loadable with weights_only=True)."""
+    np_state = np.random.get_state()
+    return {
+        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "env": env.unwrapped.np_random.bit_generator.state,
+        "action_space": env.action_space.np_random.bit_generator.state,
+    }
+
+
+def set_rng_state(state, env):
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, np.array(keys, dtype=np.uint32), *rest))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    env.unwrapped.np_random.bit_generator.state = state["env"]
+    env.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def main(args: Args) -> str:
+    """Train; return the run directory. Every check that can fail runs before that directory exists."""
+    check_args(args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint = load_checkpoint(args.resume, args.env)
+        changed = {
+            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+        }
+        if changed:
+            raise ValueError(
+                f"--resume {args.resume}: flags differ from the checkpoint's run (name: checkpoint, now): {changed}"
+            )
+        if args.total_timesteps <= checkpoint["global_step"]:
+            raise ValueError(
+                f"--total-timesteps={args.total_timesteps} must exceed the checkpoint's step {checkpoint['global_step']}"
+            )
+    if args.track:
+        try:
+            import wandb
+        except ImportError as error:
+            raise ImportError("--track logs to Weights & Biases, which is not installed: pip install wandb") from error
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS, must precede CUDA's init
+        torch.backends.cudnn.deterministic = True
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
+    env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)
+    if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
+        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+    if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
+        raise ValueError(f"--env {args.env!r}: LASER needs a bounded action box (uniform warm-up, tanh decoder), got {env.action_space}")
+
+    # LASER: one latent policy on the full observation, the latent action model; critics on the original actions
+    obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    latent_dim = args.latent_dim or act_dim
+    policy = Actor(obs_dim, latent_dim, args.hidden_dim).to(device)
+    model = LatentActionModel(obs_dim, env.action_space, latent_dim, args.model_hidden_dim, args.hidden_dim, args.dynamics_weight > 0,
+                              args.decoder_std).to(device)
+    qf1 = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf2 = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf1_target = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf2_target = SoftQNetwork(env, args.hidden_dim).to(device)
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    # the actor loss trains the policy and, through the decoded actions, the decoder (as CLAS's, paper Method)
+    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoder.parameters()), lr=args.policy_lr)
+    model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr)
+
+    # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5): keep the latent policy's entropy near -dim(v)
+    if args.autotune:
+        target_entropy = -float(latent_dim)
+        log_alpha = torch.zeros(1, requires_grad=True, device=device)
+        alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+    else:
+        alpha = torch.full((1,), args.alpha, device=device)
+
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # stores u, not v: latent actions would go stale
+
+    global_step, episode = 0, 0  # environment steps taken; index of the current training episode
+    if checkpoint is not None:
+        for name, module in [("policy", policy), ("model", model), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target),
+                             ("qf2_target", qf2_target), ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer),
+                             ("model_optimizer", model_optimizer)]:
+            module.load_state_dict(checkpoint[name])
+        if args.autotune:
+            with torch.no_grad():
+                log_alpha.copy_(checkpoint["log_alpha"])
+            a_optimizer.load_state_dict(checkpoint["a_optimizer"])
+            alpha = log_alpha.exp().detach()
+        global_step, episode = checkpoint["global_step"], checkpoint["episode"]
+        if checkpoint["buffer"] is not None:
+            rb.load_state_dict(checkpoint["buffer"])
+        else:
+            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+        if not checkpoint["episode_boundary"]:
+            warnings.warn(f"{args.resume} was taken mid-episode: that episode restarts, not an exact resume")
+        run_name = checkpoint["run_name"]
+    else:
+        run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    # From here on the run directory exists; INCOMPLETE marks it until the run finishes.
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "INCOMPLETE"), "w") as f:
+        f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+            config=vars(args), name=run_name, save_code=True,
+        )
+    # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+    eval_env = None
+    if args.eval_frequency > 0:
+        eval_env = make_env(args.env, args.seed, args.capture_video, os.path.join(run_dir, "videos"), args.max_episode_steps)
+
+    # TRY NOT TO MODIFY: start the game
+    obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
+    if checkpoint is not None:
+        set_rng_state(checkpoint["rng"], env)  # last: everything above drew from freshly seeded RNGs
+    next_save = (global_step // args.save_interval + 1) * args.save_interval
+    start_step, start_time, last_return = global_step, time.time(), float("nan")
+    progress = tqdm(total=args.total_timesteps, initial=global_step, desc=run_name, dynamic_ncols=True)
+    for global_step in range(global_step + 1, args.total_timesteps + 1):  # global_step counts this step too
+        # ALGO LOGIC: put action logic here
+        if global_step <= args.warmup_steps:  # warm-up: uniform actions, the latent model learns from them
+            action = env.action_space.sample()
+        else:  # sample v from the latent policy, decode it to u
+            with torch.no_grad():
+                _, action = act(policy, model, torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+            action = action[0].cpu().numpy()
+
+        # TRY NOT TO MODIFY: execute the game and log data.
+        next_obs, reward, termination, truncation, info = env.step(action)
+
+        # A plain env: on truncation `next_obs` is the true last observation, and we reset below
+        # ourselves, so no transition pairs a final observation with a reset one. (gymnasium 1.x's
+        # SyncVectorEnv, CleanRL's choice, autoresets in NEXT_STEP mode: the step after a done
+        # returns the reset observation, and that transition would have to be skipped.)
+        # Only `termination` stops the bootstrap: a time limit is not a terminal state.
+        rb.add(obs, next_obs, action, reward, termination)
+
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
+        obs = next_obs
+
+        episode_ended = termination or truncation
+        if episode_ended:
+            last_return = float(info["episode"]["r"])
+            writer.add_scalar("charts/episodic_return", last_return, global_step)
+            writer.add_scalar("charts/episodic_length", int(info["episode"]["l"]), global_step)
+            episode += 1
+            obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))  # seeded: reproducible after a resume
+
+        # ALGO LOGIC: training. The latent action model trains at every step, warm-up included.
+        if rb.size >= args.batch_size:
+            data = rb.sample(args.batch_size)
+            # ELBO, paper eq. (elbo_posg): E_q[log p(u | o, v)] - KL(q(v | o, u) || p(v | o))
+            reconstruction, kl, decoded, v = model.elbo_terms(data.observations, data.actions)
+            model_loss = -(reconstruction - args.kl_weight * kl).mean()
+            if model.dynamics is not None:  # LASER's latent dynamics consistency: (o, v) must predict o'
+                dynamics_loss = F.mse_loss(model.predict_next_obs(data.observations, v), data.next_observations)
+                model_loss = model_loss + args.dynamics_weight * dynamics_loss
+
+            model_optimizer.zero_grad()
+            model_loss.backward()
+            model_optimizer.step()
+
+            if global_step % 100 == 0:  # .item() waits for the device: only here
+                writer.add_scalar("losses/elbo", (reconstruction - kl).mean().item(), global_step)
+                writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), global_step)  # negative log-likelihood
+                writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), global_step)
+                writer.add_scalar("losses/kl", kl.mean().item(), global_step)
+                if model.dynamics is not None:
+                    writer.add_scalar("losses/dynamics", dynamics_loss.item(), global_step)
+
+        # SAC in latent space, after the warm-up. `rb.size`: after a resume without the buffer, refill first.
+        if global_step > args.warmup_steps and rb.size >= args.batch_size:
+            with torch.no_grad():
+                next_latents, next_log_pi, _ = policy.get_action(data.next_observations)
+                next_state_actions = model.decode_mean(data.next_observations, next_latents)
+                qf1_next_target = qf1_target(data.next_observations, next_state_actions)
+                qf2_next_target = qf2_target(data.next_observations, next_state_actions)
+                # soft value of the next state, with the latent policy's entropy
+                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_log_pi
+                # soft Bellman backup (Haarnoja et al. 2018, eq. 3)
+                next_q_value = data.rewards.flatten() + (1 - data.terminations.flatten()) * args.gamma * min_qf_next_target.view(-1)
+
+            qf1_a_values = qf1(data.observations, data.actions).view(-1)
+            qf2_a_values = qf2(data.observations, data.actions).view(-1)
+            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+            qf_loss = qf1_loss + qf2_loss
+
+            # optimize the model
+            q_optimizer.zero_grad()
+            qf_loss.backward()
+            q_optimizer.step()
+
+            if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+                for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
+                    latents, log_pi, _ = policy.get_action(data.observations)
+                    pi = model.decode_mean(data.observations, latents)  # differentiable: the decoder learns too
+                    qf1_pi = qf1(data.observations, pi)
+                    qf2_pi = qf2(data.observations, pi)
+                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+                    # policy loss: E[alpha * log pi(v|o) - Q(o, decode(o, v))] (Haarnoja et al. 2018, eq. 7)
+                    actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
+
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    actor_optimizer.step()
+
+                    if args.autotune:
+                        with torch.no_grad():
+                            _, log_pi, _ = policy.get_action(data.observations)
+                        # temperature loss (Haarnoja et al. 2018, eq. 18)
+                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
+
+                        a_optimizer.zero_grad()
+                        alpha_loss.backward()
+                        a_optimizer.step()
+                        alpha = log_alpha.exp().detach()
+
+            # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
+            if global_step % args.target_network_frequency == 0:
+                with torch.no_grad():
+                    for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                        target_param.lerp_(param, args.tau)
+                    for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
+                        target_param.lerp_(param, args.tau)
+
+            if global_step % 100 == 0:  # .item() waits for the device: only here
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
+                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)  # mean of the two, as CleanRL
+                writer.add_scalar("losses/alpha", alpha.item(), global_step)
+                if global_step % args.policy_frequency == 0:  # the actor was updated at this very step
+                    writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+                    if args.autotune:
+                        writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
+        if global_step % 100 == 0:
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/SPS", sps, global_step)
+            progress.set_postfix(SPS=sps, episodic_return=f"{last_return:.1f}", refresh=False)
+
+        if eval_env is not None and global_step % args.eval_frequency == 0:
+            eval_return, success_rate, trace = evaluate(
+                policy, model, eval_env, args.eval_episodes, args.seed, device,
+                video_name=f"eval-step-{global_step}", record=True,
+            )
+            writer.add_scalar("eval/episodic_return", eval_return, global_step)
+            if success_rate is not None:
+                writer.add_scalar("eval/success_rate", success_rate, global_step)
+            if args.save_latents:
+                os.makedirs(os.path.join(run_dir, "latents"), exist_ok=True)
+                np.savez(os.path.join(run_dir, "latents", f"step_{global_step}.npz"), **trace)
+
+        # checkpoint at the first episode end at or after each save interval (exact resume), and at the end
+        if args.save_model and ((episode_ended and global_step >= next_save) or global_step == args.total_timesteps):
+            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
+                "algorithm": ALGORITHM,
+                "format": CHECKPOINT_FORMAT,
+                "env_id": args.env,
+                "args": asdict(args),
+                "run_name": run_name,
+                "global_step": global_step,
+                "episode": episode,
+                "episode_boundary": bool(episode_ended),
+                "policy": policy.state_dict(),
+                "model": model.state_dict(),
+                "qf1": qf1.state_dict(),
+                "qf2": qf2.state_dict(),
+                "qf1_target": qf1_target.state_dict(),
+                "qf2_target": qf2_target.state_dict(),
+                "actor_optimizer": actor_optimizer.state_dict(),
+                "q_optimizer": q_optimizer.state_dict(),
+                "model_optimizer": model_optimizer.state_dict(),
+                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                "rng": get_rng_state(env),
+                "buffer": rb.state_dict() if args.save_buffer else None,
+            })
+            next_save = (global_step // args.save_interval + 1) * args.save_interval
+        progress.update()
+
+    progress.close()
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    os.remove(os.path.join(run_dir, "INCOMPLETE"))
+    return run_dir
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

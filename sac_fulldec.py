@@ -1,0 +1,725 @@
+"""FULL_DEC: one independent SAC agent per robot, trained only on what it sees at execution.
+
+The FULL_DEC baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent
+Action Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines": "all
+agents trained with the exact observations and actions they will have access to during
+execution. The agents are not provided with a communication channel." Agent i is a complete
+Soft Actor-Critic learner (Haarnoja et al. 2018, arXiv:1812.05905) of its own: a policy
+pi_i(u_i | o_i, o_c), twin soft Q-functions Q_i(o_i, o_c, u_i) with their Polyak-averaged
+targets, and a temperature with target entropy -|u_i|. The reward is the shared team reward;
+an agent never sees another agent's observation o_j or action u_j, neither when acting nor when
+training (its critic is on its own action only, so the others are part of its environment).
+The layout of the task (`env.unwrapped.layout`, envs.Layout) says which slices are o_i, o_c
+and u_i, so any of envs.TASK_IDS works, the asymmetric one included.
+
+    python sac_fulldec.py --env four-arm-lift --seed 1
+
+The N learners run in one process on one replay buffer of flat transitions (o, u, r, o'): each
+reads only its own slices of it, which is the data it would have stored alone (all agents take
+their steps together). The per-agent modules are held in ModuleLists and trained by one loss
+that is the SUM of the agents' own losses, with one Adam over all agents' parameters: no term
+mixes two agents, so agent i's gradient is exactly that of its own loss, and Adam's state is
+per parameter, which makes this N independent SAC updates in one backward pass
+(tests/test_sac_fulldec.py checks both). The logged losses are means over the agents;
+`losses/alpha_agent{i}` are the agents' temperatures.
+
+The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py sac_fulldec.py` shows
+the method. Checkpoints and resume work as there (see its docstring): taken at the first
+episode end after every `--save-interval` steps and at the end, holding every agent's actor,
+critics and targets, the optimizers, the temperatures, the counters, the RNG states and, with
+`--save-buffer`, the replay buffer; `--resume` continues exactly; a run directory holding
+`INCOMPLETE` is not a finished result.
+"""
+
+import os
+import random
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs  # registers the project's tasks (envs.TASK_IDS) as gymnasium ids
+
+ALGORITHM = "sac_fulldec"
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.use_deterministic_algorithms(True)`: same seed and flags, same numbers (on CPU)"""
+    cuda: bool = True
+    """if toggled, cuda will be enabled by default"""
+    torch_threads: int = 1
+    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
+    wandb_project_name: str = "clas"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    runs_dir: str = "runs"
+    """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
+    save_model: bool = False
+    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    save_interval: int = 100_000
+    """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
+    save_buffer: bool = False
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    resume: str | None = None
+    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+
+    # Algorithm specific arguments
+    env: str = "dual-arm-peg-in-hole"
+    """the task: one of envs.TASK_IDS (a multi-agent task: its layout gives o_i, o_c and u_i)"""
+    max_episode_steps: int | None = None
+    """override the task's time limit (None: the task's own, 500 steps for the project's tasks); for quick tests"""
+    total_timesteps: int = 1_000_000
+    """total environment steps of the experiment"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size (Haarnoja et al. 2018, Table 1: 1e6)"""
+    gamma: float = 0.99
+    """the discount factor gamma (Haarnoja et al. 2018, Table 1)"""
+    tau: float = 0.005
+    """target smoothing coefficient (Haarnoja et al. 2018, Table 1)"""
+    batch_size: int = 256
+    """the batch size of samples from the replay memory (Haarnoja et al. 2018, Table 1)"""
+    learning_starts: int = 5_000
+    """uniformly random actions for this many steps before learning starts (CleanRL's default)"""
+    policy_lr: float = 3e-4
+    """the learning rate of the policy network optimizer (Haarnoja et al. 2018, Table 1)"""
+    q_lr: float = 3e-4
+    """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed, then that many updates at once: CleanRL's default)"""
+    target_network_frequency: int = 1
+    """the frequency of updates for the target networks (Haarnoja et al. 2018, Table 1)"""
+    alpha: float = 0.2
+    """entropy regularization coefficient (used only without --autotune)"""
+    autotune: bool = True
+    """automatic tuning of the entropy coefficients, one per agent, target entropy -|u_i| (Haarnoja et al. 2018, Sec. 5)"""
+    hidden_dim: int = 256
+    """units in each of the two hidden layers of every agent's actor and critics (the paper: two hidden layers; 256 from Haarnoja et al. 2018)"""
+    eval_frequency: int = 10_000
+    """evaluate the mean action every this many steps (0: never)"""
+    eval_episodes: int = 10
+    """episodes per evaluation (the paper: 10)"""
+
+
+# Flags that may differ between a run and its resumption: they do not change the numbers.
+RESUME_MAY_CHANGE = {
+    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
+    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
+    "total_timesteps",
+}
+
+
+def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_steps=None):
+    """One environment (not a thunk: there is no vector env), with episode statistics.
+
+    With `capture_video` the env renders rgb_array frames and is wrapped (outermost) in
+    RecordVideo, which `evaluate` starts and stops; if rendering or moviepy is unavailable,
+    it warns once and returns the env without video rather than failing mid-run.
+    """
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    if capture_video:
+        env = None
+        try:
+            env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, render_mode="rgb_array", **kwargs))
+            env.reset(seed=seed)
+            frame = env.render()  # fail now, not at the first evaluation
+            if not isinstance(frame, np.ndarray):
+                raise RuntimeError(f"render() returned {type(frame).__name__}, not an rgb_array frame")
+            env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: False)
+            env.action_space.seed(seed)
+            return env
+        except Exception as error:
+            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            if env is not None:
+                env.close()
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
+    env.action_space.seed(seed)
+    return env
+
+
+def episode_seed(seed, stream, episode):
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval, episode index)."""
+    return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
+
+
+# ALGO LOGIC: initialize agent here:
+def local_obs(obs, layout, agent):
+    """What agent i sees, (o_i, o_c): (batch, |o_i| + |o_c|), cut from the flat observation by the layout."""
+    return torch.cat([obs[:, agent.obs], obs[:, layout.shared_obs]], 1)
+
+
+def local_obs_dim(layout, agent):
+    return (agent.obs.stop - agent.obs.start) + (layout.shared_obs.stop - layout.shared_obs.start)
+
+
+def agent_action_space(env, agent):
+    """Agent i's own action space: its slice u_i of the joint action box."""
+    space = env.action_space
+    return gym.spaces.Box(space.low[agent.act], space.high[agent.act], dtype=space.dtype)
+
+
+class SoftQNetwork(nn.Module):
+    """One agent's soft Q-function Q_i(o_i, o_c, u_i)."""
+
+    def __init__(self, obs_dim, act_dim, hidden_dim=256):
+        super().__init__()
+        self.fc1 = nn.Linear(obs_dim + act_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, 1)
+
+    def forward(self, x, a):
+        x = torch.cat([x, a], 1)
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        return self.fc3(x)
+
+
+class AgentQNetworks(nn.Module):
+    """Every agent's own critic, one SoftQNetwork per agent: Q_i sees only (o_i, o_c) and u_i.
+    `forward(obs, actions)` takes the flat o and u and returns (batch, n_agents), column i = Q_i."""
+
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        self.layout = env.unwrapped.layout
+        self.qfs = nn.ModuleList(
+            SoftQNetwork(local_obs_dim(self.layout, agent), agent.act.stop - agent.act.start, hidden_dim)
+            for agent in self.layout.agents
+        )
+
+    def forward(self, x, a):
+        return torch.cat([qf(local_obs(x, self.layout, agent), a[:, agent.act]) for qf, agent in zip(self.qfs, self.layout.agents)], 1)
+
+
+LOG_STD_MAX = 2
+LOG_STD_MIN = -5
+
+
+class Actor(nn.Module):
+    """One agent's policy pi_i(u_i | o_i, o_c): a tanh-Gaussian over its own action box."""
+
+    def __init__(self, obs_dim, action_space, hidden_dim=256):
+        super().__init__()
+        act_dim = int(np.prod(action_space.shape))
+        self.fc1 = nn.Linear(obs_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc_mean = nn.Linear(hidden_dim, act_dim)
+        self.fc_logstd = nn.Linear(hidden_dim, act_dim)
+        # action rescaling from tanh's (-1, 1) to the action space's bounds
+        high, low = action_space.high, action_space.low
+        self.register_buffer("action_scale", torch.tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
+
+    def forward(self, x):
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        mean = self.fc_mean(x)
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # soft clamp (SpinUp, D. Yarats)
+        return mean, log_std
+
+    def get_action(self, x):
+        """(sampled action, its log-probability, mean action); the sample is reparameterised."""
+        mean, log_std = self(x)
+        std = log_std.exp()
+        normal = torch.distributions.Normal(mean, std)
+        x_t = normal.rsample()  # reparameterization trick: mean + std * N(0, 1)
+        y_t = torch.tanh(x_t)
+        action = y_t * self.action_scale + self.action_bias
+        # change of variables through tanh and the rescaling (Haarnoja et al. 2018, Appendix C)
+        log_prob = normal.log_prob(x_t) - torch.log(self.action_scale * (1 - y_t.pow(2)) + 1e-6)
+        log_prob = log_prob.sum(1, keepdim=True)
+        mean = torch.tanh(mean) * self.action_scale + self.action_bias
+        return action, log_prob, mean
+
+    def get_mean_action(self, x):
+        """The deterministic (mean) action of get_action, drawing no noise from torch's RNG."""
+        mean, _ = self(x)
+        return torch.tanh(mean) * self.action_scale + self.action_bias
+
+
+class Policy(nn.Module):
+    """The agents' policies, one Actor per agent, each on its own (o_i, o_c): decentralized execution.
+
+    Used as one joint policy over u = [u_1, ..., u_N]: `get_action` returns the joint action, one
+    log-probability per agent, (batch, n_agents), and the joint mean action; the agents' noise
+    comes from torch's one random stream, drawn agent after agent.
+    """
+
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        self.layout = env.unwrapped.layout
+        self.actors = nn.ModuleList(
+            Actor(local_obs_dim(self.layout, agent), agent_action_space(env, agent), hidden_dim) for agent in self.layout.agents
+        )
+
+    def get_action(self, x):
+        samples, log_probs, means = [], [], []
+        for actor, agent in zip(self.actors, self.layout.agents):
+            action, log_prob, mean = actor.get_action(local_obs(x, self.layout, agent))
+            samples.append(action)
+            log_probs.append(log_prob)
+            means.append(mean)
+        return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
+
+    def get_mean_action(self, x):
+        return torch.cat([actor.get_mean_action(local_obs(x, self.layout, agent)) for actor, agent in zip(self.actors, self.layout.agents)], 1)
+
+
+class ReplayBufferSamples(NamedTuple):
+    observations: torch.Tensor
+    actions: torch.Tensor
+    next_observations: torch.Tensor
+    terminations: torch.Tensor
+    rewards: torch.Tensor
+
+
+class ReplayBuffer:
+    """FIFO of transitions, kept as tensors on `device` so that sampling copies nothing from the host."""
+
+    def __init__(self, buffer_size, obs_dim, act_dim, device):
+        self.buffer_size, self.device = buffer_size, device
+        self.observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
+        self.next_observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
+        self.actions = torch.zeros((buffer_size, act_dim), dtype=torch.float32, device=device)
+        self.rewards = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
+        # 1 only for a true terminal state; a time-limit truncation stores 0 and is bootstrapped through
+        self.terminations = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
+        self.pos, self.full = 0, False
+
+    @property
+    def size(self):
+        return self.buffer_size if self.full else self.pos
+
+    def add(self, obs, next_obs, action, reward, termination):
+        self.observations[self.pos] = torch.as_tensor(obs, dtype=torch.float32)
+        self.next_observations[self.pos] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.actions[self.pos] = torch.as_tensor(action, dtype=torch.float32)
+        self.rewards[self.pos] = float(reward)
+        self.terminations[self.pos] = float(termination)
+        self.pos = (self.pos + 1) % self.buffer_size
+        self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size):
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device)  # with replacement, as SB3/CleanRL
+        return ReplayBufferSamples(
+            self.observations[idx], self.actions[idx], self.next_observations[idx], self.terminations[idx], self.rewards[idx]
+        )
+
+    def state_dict(self):
+        n = self.size
+        return {
+            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+        }
+
+    def load_state_dict(self, state):
+        n = state["observations"].shape[0]
+        for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
+            getattr(self, name)[:n] = state[name].to(self.device)
+        self.pos, self.full = state["pos"], state["full"]
+
+
+def evaluate(actor, env, num_episodes, seed, device, video_name=None):
+    """Mean return of the mean action over `num_episodes` seeded episodes, and the success rate
+    (mean of info["success"] at each episode's last step; None if the env does not report it).
+    The same episode seeds are used at every evaluation, so the curve compares like with like."""
+    returns, successes = [], []
+    for episode in range(num_episodes):
+        obs, info = env.reset(seed=episode_seed(seed, 1, episode))
+        recording = video_name is not None and episode == 0 and isinstance(env, gym.wrappers.RecordVideo)
+        if recording:
+            env.start_recording(video_name)
+        episodic_return, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                action = actor.get_mean_action(torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+            obs, reward, terminated, truncated, info = env.step(action[0].cpu().numpy())
+            episodic_return += float(reward)
+            done = terminated or truncated
+        if recording:
+            env.stop_recording()
+        returns.append(episodic_return)
+        if "success" in info:
+            successes.append(float(info["success"]))
+    return float(np.mean(returns)), (float(np.mean(successes)) if successes else None)
+
+
+def deterministic_policy(checkpoint, env, device="cpu"):
+    """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (joint action, None: no latent)."""
+    policy = Policy(env, checkpoint["args"]["hidden_dim"]).to(device)
+    policy.load_state_dict(checkpoint["policy"])
+
+    def step(obs):
+        with torch.no_grad():
+            action = policy.get_mean_action(torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+        return action[0].cpu().numpy(), None
+
+    return step
+
+
+def check_args(args):
+    """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
+    if args.env not in envs.TASK_IDS:  # FULL_DEC needs the agents' layout (o_i, o_c, u_i) of a project task
+        raise ValueError(
+            f"--env {args.env!r} has no multi-agent layout: FULL_DEC needs one of the project's tasks {', '.join(envs.TASK_IDS)}"
+        )
+    if args.total_timesteps <= 0:
+        raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
+    if not 0 <= args.learning_starts < args.total_timesteps:
+        raise ValueError(
+            f"--learning-starts must be in [0, --total-timesteps={args.total_timesteps}), got {args.learning_starts}: "
+            "otherwise no update would happen"
+        )
+    if args.batch_size <= 0:
+        raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
+    if args.buffer_size <= args.learning_starts:
+        raise ValueError(f"--buffer-size must exceed --learning-starts={args.learning_starts}, got {args.buffer_size}")
+    for name in ("policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.eval_frequency < 0:
+        raise ValueError(f"--eval-frequency must be >= 0 (0: no evaluation), got {args.eval_frequency}")
+    if args.max_episode_steps is not None and args.max_episode_steps <= 0:
+        raise ValueError(f"--max-episode-steps must be positive, got {args.max_episode_steps}")
+    if not (0.0 <= args.gamma <= 1.0 and 0.0 < args.tau <= 1.0):
+        raise ValueError(f"need 0 <= --gamma <= 1 and 0 < --tau <= 1, got gamma={args.gamma}, tau={args.tau}")
+    if args.save_buffer and not args.save_model:
+        raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
+
+
+def save_checkpoint(path, checkpoint):
+    """Write atomically (temporary file, then rename): a run killed while saving leaves no corrupt checkpoint."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    torch.save(checkpoint, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path, env_id=None, device="cpu"):
+    """Load a sac_fulldec checkpoint with `weights_only=True`; ValueError if it is not one, or is for another task."""
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:
+        raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
+    if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
+        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+    if checkpoint["algorithm"] != ALGORITHM:
+        raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
+    if checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path!r} has format {checkpoint.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    if env_id is not None and checkpoint["env_id"] != env_id:
+        raise ValueError(f"checkpoint {path!r} is for env {checkpoint['env_id']!r}, expected {env_id!r}")
+    return checkpoint
+
+
+def get_rng_state(env):
+    """Every RNG the training draws from, as tensors, lists and ints (loadable with weights_only=True)."""
+    np_state = np.random.get_state()
+    return {
+        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "env": env.unwrapped.np_random.bit_generator.state,
+        "action_space": env.action_space.np_random.bit_generator.state,
+    }
+
+
+def set_rng_state(state, env):
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, np.array(keys, dtype=np.uint32), *rest))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    env.unwrapped.np_random.bit_generator.state = state["env"]
+    env.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def main(args: Args) -> str:
+    """Train; return the run directory. Every check that can fail runs before that directory exists."""
+    check_args(args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint = load_checkpoint(args.resume, args.env)
+        changed = {
+            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+        }
+        if changed:
+            raise ValueError(
+                f"--resume {args.resume}: flags differ from the checkpoint's run (name: checkpoint, now): {changed}"
+            )
+        if args.total_timesteps <= checkpoint["global_step"]:
+            raise ValueError(
+                f"--total-timesteps={args.total_timesteps} must exceed the checkpoint's step {checkpoint['global_step']}"
+            )
+    if args.track:
+        try:
+            import wandb
+        except ImportError as error:
+            raise ImportError("--track logs to Weights & Biases, which is not installed: pip install wandb") from error
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS, must precede CUDA's init
+        torch.backends.cudnn.deterministic = True
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
+    env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)
+    if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
+        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+
+    # FULL_DEC: per agent i an actor pi_i(u_i | o_i, o_c) and twin critics Q_i(o_i, o_c, u_i), with targets
+    layout = env.unwrapped.layout
+    n_agents = layout.n_agents
+    policy = Policy(env, args.hidden_dim).to(device)
+    qf1 = AgentQNetworks(env, args.hidden_dim).to(device)
+    qf2 = AgentQNetworks(env, args.hidden_dim).to(device)
+    qf1_target = AgentQNetworks(env, args.hidden_dim).to(device)
+    qf2_target = AgentQNetworks(env, args.hidden_dim).to(device)
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    # one Adam over all agents = one per agent: Adam's state is per parameter, no loss term mixes agents
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    actor_optimizer = optim.Adam(list(policy.parameters()), lr=args.policy_lr)
+
+    # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per agent:
+    # keep each agent's entropy near -|u_i|
+    if args.autotune:
+        target_entropy = -torch.tensor([agent.act.stop - agent.act.start for agent in layout.agents], dtype=torch.float32, device=device)
+        log_alpha = torch.zeros(n_agents, requires_grad=True, device=device)
+        alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+    else:
+        alpha = torch.full((n_agents,), args.alpha, device=device)
+
+    rb = ReplayBuffer(args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device)
+
+    global_step, episode = 0, 0  # environment steps taken; index of the current training episode
+    if checkpoint is not None:
+        for name, module in [("policy", policy), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target), ("qf2_target", qf2_target),
+                             ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer)]:
+            module.load_state_dict(checkpoint[name])
+        if args.autotune:
+            with torch.no_grad():
+                log_alpha.copy_(checkpoint["log_alpha"])
+            a_optimizer.load_state_dict(checkpoint["a_optimizer"])
+            alpha = log_alpha.exp().detach()
+        global_step, episode = checkpoint["global_step"], checkpoint["episode"]
+        if checkpoint["buffer"] is not None:
+            rb.load_state_dict(checkpoint["buffer"])
+        else:
+            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+        if not checkpoint["episode_boundary"]:
+            warnings.warn(f"{args.resume} was taken mid-episode: that episode restarts, not an exact resume")
+        run_name = checkpoint["run_name"]
+    else:
+        run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    # From here on the run directory exists; INCOMPLETE marks it until the run finishes.
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "INCOMPLETE"), "w") as f:
+        f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
+    if args.track:
+        wandb.init(
+            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+            config=vars(args), name=run_name, save_code=True,
+        )
+    # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+    eval_env = None
+    if args.eval_frequency > 0:
+        eval_env = make_env(args.env, args.seed, args.capture_video, os.path.join(run_dir, "videos"), args.max_episode_steps)
+
+    # TRY NOT TO MODIFY: start the game
+    obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
+    if checkpoint is not None:
+        set_rng_state(checkpoint["rng"], env)  # last: everything above drew from freshly seeded RNGs
+    next_save = (global_step // args.save_interval + 1) * args.save_interval
+    start_step, start_time, last_return = global_step, time.time(), float("nan")
+    progress = tqdm(total=args.total_timesteps, initial=global_step, desc=run_name, dynamic_ncols=True)
+    for global_step in range(global_step + 1, args.total_timesteps + 1):  # global_step counts this step too
+        # ALGO LOGIC: put action logic here
+        if global_step <= args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action, _, _ = policy.get_action(torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+            action = action[0].cpu().numpy()
+
+        # TRY NOT TO MODIFY: execute the game and log data.
+        next_obs, reward, termination, truncation, info = env.step(action)
+
+        # A plain env: on truncation `next_obs` is the true last observation, and we reset below
+        # ourselves, so no transition pairs a final observation with a reset one. (gymnasium 1.x's
+        # SyncVectorEnv, CleanRL's choice, autoresets in NEXT_STEP mode: the step after a done
+        # returns the reset observation, and that transition would have to be skipped.)
+        # Only `termination` stops the bootstrap: a time limit is not a terminal state.
+        rb.add(obs, next_obs, action, reward, termination)
+
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
+        obs = next_obs
+
+        episode_ended = termination or truncation
+        if episode_ended:
+            last_return = float(info["episode"]["r"])
+            writer.add_scalar("charts/episodic_return", last_return, global_step)
+            writer.add_scalar("charts/episodic_length", int(info["episode"]["l"]), global_step)
+            episode += 1
+            obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))  # seeded: reproducible after a resume
+
+        # ALGO LOGIC: training. `rb.size`, not global_step: after a resume without the buffer, refill first.
+        # Every loss below is a vector of the agents' own losses, (n_agents,); their sum is minimized.
+        if rb.size > args.learning_starts:
+            data = rb.sample(args.batch_size)
+            with torch.no_grad():
+                # each agent's next action u'_i ~ pi_i(. | o'_i, o'_c): (batch, act_dim), log-probs (batch, n_agents)
+                next_state_actions, next_state_log_pi, _ = policy.get_action(data.next_observations)
+                qf1_next_target = qf1_target(data.next_observations, next_state_actions)  # (batch, n_agents)
+                qf2_next_target = qf2_target(data.next_observations, next_state_actions)
+                # soft value of the next state, with the smaller of the twin targets against overestimation; per agent
+                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
+                # soft Bellman backup (Haarnoja et al. 2018, eq. 3) of every agent, on the shared team reward
+                next_q_value = data.rewards + (1 - data.terminations) * args.gamma * min_qf_next_target  # (batch, n_agents)
+
+            qf1_a_values = qf1(data.observations, data.actions)  # (batch, n_agents), column i = Q_i(o_i, o_c, u_i)
+            qf2_a_values = qf2(data.observations, data.actions)
+            qf1_loss = F.mse_loss(qf1_a_values, next_q_value, reduction="none").mean(0)  # (n_agents,)
+            qf2_loss = F.mse_loss(qf2_a_values, next_q_value, reduction="none").mean(0)
+            qf_loss = qf1_loss + qf2_loss
+
+            # optimize the model
+            q_optimizer.zero_grad()
+            qf_loss.sum().backward()
+            q_optimizer.step()
+
+            if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+                for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
+                    pi, log_pi, _ = policy.get_action(data.observations)
+                    qf1_pi = qf1(data.observations, pi)  # column i depends on pi_i's u_i only
+                    qf2_pi = qf2(data.observations, pi)
+                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+                    # policy loss of agent i: E[alpha_i * log pi_i(u_i|o_i,o_c) - Q_i(o_i, o_c, u_i)] (Haarnoja et al. 2018, eq. 7)
+                    actor_loss = ((alpha * log_pi) - min_qf_pi).mean(0)  # (n_agents,)
+
+                    actor_optimizer.zero_grad()
+                    actor_loss.sum().backward()
+                    actor_optimizer.step()
+
+                    if args.autotune:
+                        with torch.no_grad():
+                            _, log_pi, _ = policy.get_action(data.observations)
+                        # temperature loss (Haarnoja et al. 2018, eq. 18), one per agent
+                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean(0)  # (n_agents,)
+
+                        a_optimizer.zero_grad()
+                        alpha_loss.sum().backward()
+                        a_optimizer.step()
+                        alpha = log_alpha.exp().detach()
+
+            # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
+            if global_step % args.target_network_frequency == 0:
+                with torch.no_grad():
+                    for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                        target_param.lerp_(param, args.tau)
+                    for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
+                        target_param.lerp_(param, args.tau)
+
+            if global_step % 100 == 0:  # .item() waits for the device: only here; all means over the agents
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.mean().item(), global_step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.mean().item(), global_step)
+                writer.add_scalar("losses/qf_loss", qf_loss.mean().item() / 2.0, global_step)  # mean of the two, as CleanRL
+                writer.add_scalar("losses/alpha", alpha.mean().item(), global_step)
+                for i, agent_alpha in enumerate(alpha.tolist()):
+                    writer.add_scalar(f"losses/alpha_agent{i}", agent_alpha, global_step)
+                if global_step % args.policy_frequency == 0:  # the actor was updated at this very step
+                    writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
+                    if args.autotune:
+                        writer.add_scalar("losses/alpha_loss", alpha_loss.mean().item(), global_step)
+        if global_step % 100 == 0:
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/SPS", sps, global_step)
+            progress.set_postfix(SPS=sps, episodic_return=f"{last_return:.1f}", refresh=False)
+
+        if eval_env is not None and global_step % args.eval_frequency == 0:
+            eval_return, success_rate = evaluate(
+                policy, eval_env, args.eval_episodes, args.seed, device, video_name=f"eval-step-{global_step}"
+            )
+            writer.add_scalar("eval/episodic_return", eval_return, global_step)
+            if success_rate is not None:
+                writer.add_scalar("eval/success_rate", success_rate, global_step)
+
+        # checkpoint at the first episode end at or after each save interval (exact resume), and at the end
+        if args.save_model and ((episode_ended and global_step >= next_save) or global_step == args.total_timesteps):
+            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
+                "algorithm": ALGORITHM,
+                "format": CHECKPOINT_FORMAT,
+                "env_id": args.env,
+                "args": asdict(args),
+                "run_name": run_name,
+                "global_step": global_step,
+                "episode": episode,
+                "episode_boundary": bool(episode_ended),
+                "policy": policy.state_dict(),
+                "qf1": qf1.state_dict(),
+                "qf2": qf2.state_dict(),
+                "qf1_target": qf1_target.state_dict(),
+                "qf2_target": qf2_target.state_dict(),
+                "actor_optimizer": actor_optimizer.state_dict(),
+                "q_optimizer": q_optimizer.state_dict(),
+                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                "rng": get_rng_state(env),
+                "buffer": rb.state_dict() if args.save_buffer else None,
+            })
+            next_save = (global_step // args.save_interval + 1) * args.save_interval
+        progress.update()
+
+    progress.close()
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    os.remove(os.path.join(run_dir, "INCOMPLETE"))
+    return run_dir
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
