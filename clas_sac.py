@@ -236,7 +236,8 @@ class Actor(nn.Module):
         x_t = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)  # reparameterization
         y_t = torch.tanh(x_t)
         # change of variables through tanh (Haarnoja et al. 2018, Appendix C)
-        log_prob = torch.distributions.Normal(mean, std).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
+        # validate_args=False: the checks would read the arguments back from the device, a sync per call
+        log_prob = torch.distributions.Normal(mean, std, validate_args=False).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
         log_prob = log_prob.sum(1, keepdim=True)
         return y_t, log_prob, torch.tanh(mean)
 
@@ -307,7 +308,8 @@ def tanh_gaussian_log_prob(y, mean, log_std):
     """log density of y = tanh(x), x ~ N(mean, std), summed over the last dimension."""
     y = y.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS)
     x = torch.atanh(y)
-    return (torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(1 - y.pow(2))).sum(-1)
+    # validate_args=False: the checks would read the arguments back from the device, a sync per call
+    return (torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(1 - y.pow(2))).sum(-1)
 
 
 def gaussian_kl(mean_q, log_std_q, mean_p, log_std_p):
@@ -321,13 +323,14 @@ class LatentLayout:
     """Which observation entries and latent entries each policy, prior factor and decoder reads.
 
     Latent order: [v_1, ..., v_N, v_c] (partial) or [v_c] (full). Built from the task's layout
-    (envs.Layout), so nothing here knows a task's dimensions.
+    (envs.Layout), so nothing here knows a task's dimensions. The index tensors live on `device`:
+    a host index into a device tensor would be copied there at every call, a sync.
     """
 
-    def __init__(self, layout, observability, latent_agent_dim=None, latent_shared_dim=None):
-        obs_i = [torch.arange(a.obs.start, a.obs.stop) for a in layout.agents]
-        obs_c = torch.arange(layout.shared_obs.start, layout.shared_obs.stop)
-        obs_all = torch.arange(0, layout.shared_obs.stop)
+    def __init__(self, layout, observability, latent_agent_dim=None, latent_shared_dim=None, device="cpu"):
+        obs_i = [torch.arange(a.obs.start, a.obs.stop, device=device) for a in layout.agents]
+        obs_c = torch.arange(layout.shared_obs.start, layout.shared_obs.stop, device=device)
+        obs_all = torch.arange(0, layout.shared_obs.stop, device=device)
         self.act_slices = [a.act for a in layout.agents]
         act_sizes = [a.act.stop - a.act.start for a in layout.agents]
         if observability == "partial":
@@ -336,15 +339,15 @@ class LatentLayout:
             self.policy_obs = obs_i + [obs_c]  # pi_i(v_i | o_i), then pi_c(v_c | o_c); the prior likewise
             self.policy_sizes = agent_sizes + [shared_size]
             starts = np.cumsum([0] + self.policy_sizes)
-            lat_c = torch.arange(starts[-2], starts[-1])
+            lat_c = torch.arange(starts[-2], starts[-1], device=device)
             self.decoder_obs = [torch.cat([o, obs_c]) for o in obs_i]  # decoder i: (o_i, o_c, v_i, v_c)
-            self.decoder_latent = [torch.cat([torch.arange(starts[i], starts[i + 1]), lat_c]) for i in range(len(obs_i))]
+            self.decoder_latent = [torch.cat([torch.arange(starts[i], starts[i + 1], device=device), lat_c]) for i in range(len(obs_i))]
         else:
             shared_size = latent_shared_dim or sum(act_sizes)
             self.policy_obs, self.policy_sizes = [obs_all], [shared_size]  # pi(v | o)
             self.decoder_obs = [obs_all] * len(obs_i)  # decoder i: (o, v)
-            self.decoder_latent = [torch.arange(shared_size)] * len(obs_i)
-            lat_c = torch.arange(shared_size)
+            self.decoder_latent = [torch.arange(shared_size, device=device)] * len(obs_i)
+            lat_c = torch.arange(shared_size, device=device)
         self.shared_policy = len(self.policy_sizes) - 1  # index of pi_c among the policies
         self.shared_latent = lat_c  # v_c's entries of v, zeroed by --mask-shared-latent
         self.latent_dim = sum(self.policy_sizes)
@@ -502,7 +505,7 @@ def evaluate(policy, model, env, num_episodes, seed, device, mask_shared_latent=
 def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False):
     """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (action, latent action v)."""
     args = checkpoint["args"]
-    latent = LatentLayout(env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"])
+    latent = LatentLayout(env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"], device)
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy, model = Policy(latent, args["hidden_dim"]).to(device), LatentActionModel(
         latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"], args["decoder_std"]).to(device)
@@ -515,7 +518,7 @@ def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False
             v, action = act(policy, model, obs_t, mask_shared_latent, deterministic=True)
         return action[0].cpu().numpy(), v[0].cpu().numpy()
 
-    step.shared_latent = latent.shared_latent.numpy()  # v_c's entries of v, for the latent analysis
+    step.shared_latent = latent.shared_latent.cpu().numpy()  # v_c's entries of v, for the latent analysis
     return step
 
 
@@ -645,7 +648,7 @@ def main(args: Args) -> str:
         raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
 
     # CLAS: latent layout, policies, latent action model; central critics on the original actions
-    latent = LatentLayout(env.unwrapped.layout, args.observability, args.latent_agent_dim, args.latent_shared_dim)
+    latent = LatentLayout(env.unwrapped.layout, args.observability, args.latent_agent_dim, args.latent_shared_dim, device)
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy = Policy(latent, args.hidden_dim).to(device)
     model = LatentActionModel(latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim, args.decoder_std).to(device)
@@ -656,10 +659,11 @@ def main(args: Args) -> str:
     qf2_target = SoftQNetwork(env, args.hidden_dim).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
     # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method)
-    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoders.parameters()), lr=args.policy_lr)
-    model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr)
+    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoders.parameters()), lr=args.policy_lr, fused=True)
+    model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr, fused=True)
 
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per latent policy:
     # keep each policy's entropy near -dim(v_k)
@@ -667,7 +671,7 @@ def main(args: Args) -> str:
         target_entropy = -torch.tensor(latent.policy_sizes, dtype=torch.float32, device=device)
         log_alpha = torch.zeros(len(latent.policy_sizes), requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
-        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((len(latent.policy_sizes),), args.alpha, device=device)
 
@@ -794,6 +798,9 @@ def main(args: Args) -> str:
             q_optimizer.step()
 
             if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+                # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
+                qf1.requires_grad_(False)
+                qf2.requires_grad_(False)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     latents, log_pis, _ = policy.get_action(data.observations)
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoders learn too
@@ -808,15 +815,16 @@ def main(args: Args) -> str:
                     actor_optimizer.step()
 
                     if args.autotune:
-                        with torch.no_grad():
-                            _, log_pis, _ = policy.get_action(data.observations)
                         # temperature loss (Haarnoja et al. 2018, eq. 18), one per policy
-                        alpha_loss = (-log_alpha.exp() * (log_pis + target_entropy)).mean(0).sum()
+                        # on the actor step's log_pis (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
+                        alpha_loss = (-log_alpha.exp() * (log_pis.detach() + target_entropy)).mean(0).sum()
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
                         alpha = log_alpha.exp().detach()
+                qf1.requires_grad_(True)
+                qf2.requires_grad_(True)
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if global_step % args.target_network_frequency == 0:

@@ -244,7 +244,8 @@ class Actor(nn.Module):
         x_t = mean + std * torch.randn(mean.shape, device=mean.device)  # reparameterization
         y_t = torch.tanh(x_t)
         # change of variables through tanh (Haarnoja et al. 2018, Appendix C)
-        log_prob = torch.distributions.Normal(mean, std).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
+        # validate_args=False: the checks would read the arguments back from the device, a sync per call
+        log_prob = torch.distributions.Normal(mean, std, validate_args=False).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
         log_prob = log_prob.sum(1, keepdim=True)
         return y_t, log_prob, torch.tanh(mean)
 
@@ -282,7 +283,8 @@ def tanh_gaussian_log_prob(y, mean, log_std):
     """log density of y = tanh(x), x ~ N(mean, std), summed over the last dimension."""
     y = y.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS)
     x = torch.atanh(y)
-    return (torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(1 - y.pow(2))).sum(-1)
+    # validate_args=False: the checks would read the arguments back from the device, a sync per call
+    return (torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(1 - y.pow(2))).sum(-1)
 
 
 def gaussian_kl(mean_q, log_std_q, mean_p, log_std_p):
@@ -595,17 +597,18 @@ def main(args: Args) -> str:
     qf2_target = SoftQNetwork(env, args.hidden_dim).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
     # the actor loss trains the policy and, through the decoded actions, the decoder (as CLAS's, paper Method)
-    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoder.parameters()), lr=args.policy_lr)
-    model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr)
+    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoder.parameters()), lr=args.policy_lr, fused=True)
+    model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr, fused=True)
 
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5): keep the latent policy's entropy near -dim(v)
     if args.autotune:
         target_entropy = -float(latent_dim)
         log_alpha = torch.zeros(1, requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
-        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((1,), args.alpha, device=device)
 
@@ -736,6 +739,9 @@ def main(args: Args) -> str:
             q_optimizer.step()
 
             if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+                # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
+                qf1.requires_grad_(False)
+                qf2.requires_grad_(False)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     latents, log_pi, _ = policy.get_action(data.observations)
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoder learns too
@@ -750,15 +756,16 @@ def main(args: Args) -> str:
                     actor_optimizer.step()
 
                     if args.autotune:
-                        with torch.no_grad():
-                            _, log_pi, _ = policy.get_action(data.observations)
                         # temperature loss (Haarnoja et al. 2018, eq. 18)
-                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
+                        # on the actor step's log_pi (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
+                        alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
                         alpha = log_alpha.exp().detach()
+                qf1.requires_grad_(True)
+                qf2.requires_grad_(True)
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if global_step % args.target_network_frequency == 0:

@@ -233,7 +233,7 @@ class Actor(nn.Module):
         """(sampled action, its log-probability, mean action); the sample is reparameterised."""
         mean, log_std = self(x)
         std = log_std.exp()
-        normal = torch.distributions.Normal(mean, std)
+        normal = torch.distributions.Normal(mean, std, validate_args=False)  # no checks: they would sync with the device
         x_t = normal.rsample()  # reparameterization trick: mean + std * N(0, 1)
         y_t = torch.tanh(x_t)
         action = y_t * self.action_scale + self.action_bias
@@ -498,8 +498,9 @@ def main(args: Args) -> str:
     qf2_target = SoftQNetwork(env, args.hidden_dim).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
-    actor_optimizer = optim.Adam(list(policy.parameters()), lr=args.policy_lr)
+    # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
+    actor_optimizer = optim.Adam(list(policy.parameters()), lr=args.policy_lr, fused=True)
 
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per agent:
     # keep each agent's entropy near -|u_i|
@@ -507,7 +508,7 @@ def main(args: Args) -> str:
         target_entropy = -torch.tensor([agent.act.stop - agent.act.start for agent in layout.agents], dtype=torch.float32, device=device)
         log_alpha = torch.zeros(n_agents, requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
-        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((n_agents,), args.alpha, device=device)
 
@@ -617,6 +618,9 @@ def main(args: Args) -> str:
             q_optimizer.step()
 
             if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+                # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
+                qf1.requires_grad_(False)
+                qf2.requires_grad_(False)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     # one joint sample of the CURRENT policies: agent i's gradient flows through u_i, the others'
                     # actions u_j are what pi_j does now (not the buffer's, as in MADDPG's eq. 5; see the docstring)
@@ -632,15 +636,16 @@ def main(args: Args) -> str:
                     actor_optimizer.step()
 
                     if args.autotune:
-                        with torch.no_grad():
-                            _, log_pi, _ = policy.get_action(data.observations)
                         # temperature loss (Haarnoja et al. 2018, eq. 18), one per agent
-                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean(0).sum()
+                        # on the actor step's log_pi (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
+                        alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean(0).sum()
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
                         alpha = log_alpha.exp().detach()
+                qf1.requires_grad_(True)
+                qf2.requires_grad_(True)
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if global_step % args.target_network_frequency == 0:
