@@ -7,10 +7,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import clas_sac
 import envs
+from helpers import scalars
 
 KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -32,15 +32,6 @@ def tiny_args(tmp_path, **overrides):
     )
     fields.update(overrides)
     return clas_sac.Args(**fields)
-
-
-def scalars(run_dir, without=("charts/SPS",)):
-    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    accumulator.Reload()
-    return {
-        tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
-        for tag in accumulator.Tags()["scalars"] if tag not in without
-    }
 
 
 def modules(observability="partial", seed=0, hidden=32, decoder_std=clas_sac.Args.decoder_std):

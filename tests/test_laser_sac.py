@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
 import laser_sac
+from helpers import only_after, scalars
 
 KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -33,20 +33,6 @@ def tiny_args(tmp_path, **overrides):
     )
     fields.update(overrides)
     return laser_sac.Args(**fields)
-
-
-def scalars(run_dir, without=("charts/SPS",)):
-    """{tag: [(step, value), ...]} as TensorBoard reads the run directory (purges included)."""
-    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    accumulator.Reload()
-    return {
-        tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
-        for tag in accumulator.Tags()["scalars"] if tag not in without
-    }
-
-
-def only_after(logs, step):
-    return {tag: [(s, v) for s, v in events if s > step] for tag, events in logs.items()}
 
 
 @pytest.fixture
