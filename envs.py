@@ -292,7 +292,8 @@ class _AttachedPot:
         self.sim.forward()
 
     # -- state of the pot -------------------------------------------------------------------
-    def _setup_pot_references(self):
+    def _setup_references(self):
+        super()._setup_references()  # the robosuite env's own references (the mixin comes first in the MRO)
         self.pot_body_id = self.sim.model.body_name2id(self.pot.root_body)
         self.pot_center_id = self.sim.model.site_name2id(self.pot.important_sites["center"])
         self.table_top_id = self.sim.model.site_name2id("table_top")
@@ -329,10 +330,6 @@ class AttachedTwoArmLift(_AttachedPot, TwoArmLift):
     def _load_model(self):
         super()._load_model()
         self._attach_handles_in_model()
-
-    def _setup_references(self):
-        super()._setup_references()
-        self._setup_pot_references()
 
     def _reset_internal(self):
         super()._reset_internal()
@@ -421,10 +418,6 @@ class FourArmLift(_AttachedPot, ManipulationEnv):
         self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots],
                                       mujoco_objects=self.pot)
         self._attach_handles_in_model()
-
-    def _setup_references(self):
-        super()._setup_references()
-        self._setup_pot_references()
 
     def _reset_internal(self):
         super()._reset_internal()
