@@ -179,6 +179,52 @@ def test_time_limit_is_not_stored_as_termination(tmp_path):
     assert not np.allclose(next_obs[199], obs[200])  # across the time limit it is not: episode 2 starts from reset
 
 
+def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path):
+    run_dir = sac_single.main(tiny_args(tmp_path, total_timesteps=600, num_envs=2, eval_frequency=300, save_model=True, save_buffer=True))
+    logs = scalars(run_dir, without=())
+    assert TRAIN_KEYS | {"eval/episodic_return"} <= set(logs)
+    # 300 iterations of one step in each environment: both end their first 200-step episode at step 400
+    assert [s for s, _ in logs["charts/episodic_return"]] == [400, 400]
+    assert [v for _, v in logs["charts/episodic_length"]] == [200, 200]
+    assert logs["charts/episodic_return"][0][1] != logs["charts/episodic_return"][1][1]
+    assert [s for s, _ in logs["losses/qf1_loss"]] == [200, 300, 400, 500, 600]
+    assert [s for s, _ in logs["eval/episodic_return"]] == [300, 600]
+    checkpoint = sac_single.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_600.pt"), "Pendulum-v1")
+    assert checkpoint["episodes"] == [1, 1]
+    # one critic update per environment step once the buffer holds learning_starts=100 transitions
+    assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 600 - 100
+    buffer = checkpoint["buffer"]
+    obs, next_obs = buffer["observations"].numpy(), buffer["next_observations"].numpy()
+    assert len(obs) == 600
+    for k in (0, 1):  # row 2 i + k is environment k's i-th step
+        assert np.array_equal(next_obs[k::2][:199], obs[k::2][1:200])
+        assert not np.allclose(next_obs[k::2][199], obs[k::2][200])  # its second episode starts from a reset
+    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+
+
+def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
+    common = dict(num_envs=2, total_timesteps=1000, save_model=True, save_buffer=True, save_interval=300, eval_frequency=500)
+    full = sac_single.main(tiny_args(tmp_path / "full", **common))
+    again = sac_single.main(tiny_args(tmp_path / "again", **common))
+    assert scalars(again) == scalars(full)
+    # the first step at or after 300 at which both environments end an episode: 400
+    assert sorted(os.listdir(os.path.join(full, "checkpoints"))) == ["step_1000.pt", "step_400.pt", "step_800.pt"]
+    checkpoint = os.path.join(full, "checkpoints", "step_400.pt")
+    resumed = sac_single.main(tiny_args(tmp_path / "resumed", **common, resume=checkpoint))
+    expected = only_after(scalars(full), 400)
+    assert expected["charts/episodic_return"] and expected["losses/qf1_loss"] and expected["eval/episodic_return"]
+    assert scalars(resumed) == expected
+
+
+def test_project_task_runs_with_two_envs(tmp_path):
+    args = tiny_args(tmp_path, env="dual-arm-lift", num_envs=2, total_timesteps=100, learning_starts=50, batch_size=16,
+                     max_episode_steps=25, eval_frequency=100, eval_episodes=1)
+    logs = scalars(sac_single.main(args), without=())
+    assert TRAIN_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert [s for s, _ in logs["charts/episodic_return"]] == [50, 50, 100, 100]
+    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
+
+
 class NoRenderEnv(gym.Env):
     """A tiny env without any render mode, to exercise --capture-video's fallback."""
 
@@ -225,7 +271,7 @@ def write(path, payload):
 
 @pytest.mark.parametrize("case", [
     "unknown env", "no steps", "learning never starts", "no batch", "other algorithm", "other task",
-    "corrupt file", "truncated checkpoint", "not a checkpoint", "missing file",
+    "corrupt file", "truncated checkpoint", "not a checkpoint", "missing file", "no envs", "steps not a multiple of envs",
 ])
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, pendulum_checkpoint, case):
     _, good = pendulum_checkpoint
@@ -246,6 +292,8 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
         "truncated checkpoint": ({"resume": write(tmp_path / "half.pt", half)}, r"cannot read checkpoint"),
         "not a checkpoint": ({"resume": write(tmp_path / "weights.pt", {"weight": torch.zeros(3)})}, r"is not a checkpoint of this project"),
         "missing file": ({"resume": str(tmp_path / "nowhere.pt")}, r"cannot read checkpoint .*nowhere\.pt"),
+        "no envs": ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
+        "steps not a multiple of envs": ({"num_envs": 3}, r"--total-timesteps=500 must be a multiple of --num-envs=3"),
     }[case]
     with pytest.raises(ValueError, match=message):
         sac_single.main(tiny_args(tmp_path, **overrides))
