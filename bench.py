@@ -12,7 +12,8 @@
     action 14, two 256x256 critics, batch 256): each idea alone, all of them (the scripts),
     ideas measured and left out, a profile of where the time goes, and the FLOP bound.
 (c) `train`: training steps/s of every algorithm script on dual-arm-lift after learning starts
-    (the update running at every step), evaluation off.
+    (the update running at every step), evaluation off, with 1 and 2 environments (`--num-envs`;
+    an iteration takes one step in each and as many updates, so the update-to-data ratio is 1).
 
 Variants are interleaved round by round and summarised by their median, so a change in the
 machine's load hits them alike: compare ratios within one run, never numbers across runs.
@@ -63,6 +64,10 @@ class Args:
     """update table: rounds; each round runs every variant for --policy-frequency steps (None: 200, --quick 60)"""
     train_steps: int | None = None
     """train table: steps timed after learning starts, per script (None: 1500, --quick 300)"""
+    num_envs: tuple[int, ...] = (1, 2)
+    """train table: the scripts' --num-envs values to time (2 and more: one subprocess per environment)"""
+    algorithms: tuple[Literal["sac_single", "laser_sac", "clas_sac", "sac_fulldec", "sac_sharedq"], ...] = ALGORITHMS
+    """train table: the scripts to time"""
     learning_starts: int | None = None
     """train table: random-action steps before the updates (LASER's and CLAS's --warmup-steps; None: 1000, --quick 500)"""
     compile: bool | None = None
@@ -368,7 +373,7 @@ def profile(learner, cycle, rounds, policy_frequency, rows):
 
 # (c) training steps/s of the scripts -------------------------------------------------------------
 
-def training_sps(algorithm, args, runs_dir):
+def training_sps(algorithm, args, runs_dir, num_envs=1):
     """Steps/s of one short training run on dual-arm-lift, from the wall times TensorBoard records
     with `charts/SPS` (every 100 steps), over the steps after the first 100 updates."""
     module = __import__(algorithm)
@@ -377,7 +382,7 @@ def training_sps(algorithm, args, runs_dir):
     first = -(-(args.learning_starts + 100) // 100) * 100  # a step that logs charts/SPS
     total = first + -(-args.train_steps // 100) * 100
     run_args = module.Args(env="dual-arm-lift", seed=args.seed, total_timesteps=total, buffer_size=total + 1,
-                           eval_frequency=0, runs_dir=runs_dir, torch_threads=args.torch_threads,
+                           eval_frequency=0, runs_dir=runs_dir, torch_threads=args.torch_threads, num_envs=num_envs,
                            **{starts: args.learning_starts})
     run_dir = module.main(run_args)
     accumulator = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
@@ -389,14 +394,18 @@ def training_sps(algorithm, args, runs_dir):
 def train_table(args):
     rows = []
     with tempfile.TemporaryDirectory() as runs_dir:
-        for algorithm in ALGORITHMS:
-            sps = training_sps(algorithm, args, runs_dir)
-            rows.append([f"`{algorithm}.py`", f"{sps:.1f}", f"{1e3 / sps:.1f}"])
+        for algorithm in args.algorithms:
+            sps = [training_sps(algorithm, args, runs_dir, n) for n in args.num_envs]
+            ratios = [f"{s / sps[0]:.2f}x" for s in sps[1:]]
+            rows.append([f"`{algorithm}.py`", *(f"{s:.1f}" for s in sps), *ratios, f"{1e3 / sps[0]:.1f}"])
             print(f"  {algorithm} done", flush=True)
+    n = args.num_envs
+    header = ["script", *(f"steps/s, {k} env{'s' * (k > 1)}" for k in n), *(f"{k} vs {n[0]}" for k in n[1:]),
+              f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)"]
     return (f"dual-arm-lift, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
             f"training), then {args.train_steps} steps timed after the first 100 updates; batch 256, evaluation off, "
-            f"{args.torch_threads} torch thread(s).\n\n"
-            + markdown(["script", "training steps/s", "ms per step (env step + action + update)"], rows))
+            f"{args.torch_threads} torch thread(s), one update per environment step at every --num-envs.\n\n"
+            + markdown(header, rows))
 
 
 def main(args):

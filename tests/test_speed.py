@@ -226,3 +226,14 @@ def test_clas_latent_layout_keeps_its_index_tensors_on_the_device(observability)
     latent = clas_sac.LatentLayout(layout, observability, device="meta")
     indices = latent.policy_obs + latent.decoder_obs + latent.decoder_latent + [latent.shared_latent]
     assert all(index.device.type == "meta" for index in indices)
+
+
+def test_train_table_times_each_script_at_one_and_two_envs():
+    args = bench.defaults(bench.Args(tables=("train",), algorithms=("sac_single",), num_envs=(1, 2), train_steps=100, learning_starts=100))
+    table = bench.train_table(args)
+    header, _, row = table.splitlines()[-3:]
+    assert header.startswith("| script | steps/s, 1 env | steps/s, 2 envs | 2 vs 1 |")
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[0] == "`sac_single.py`"
+    assert float(cells[1]) > 0 and float(cells[2]) > 0
+    assert cells[3].endswith("x") and abs(float(cells[3][:-1]) - float(cells[2]) / float(cells[1])) < 0.02  # from unrounded rates
