@@ -1,6 +1,6 @@
 """Tests of sac_fulldec.py: the agents' independence, tiny runs on every task, checkpoints, errors.
 
-    pytest tests/test_sac_fulldec.py            # the default suite (about 30 s on 2 cores)
+    pytest tests/test_sac_fulldec.py            # the default suite (about 45 s on 2 cores)
 """
 
 import copy
@@ -262,12 +262,76 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
     assert not os.path.exists(os.path.join(resumed, "INCOMPLETE"))
 
 
+@pytest.fixture(scope="module")
+def two_env_run(tmp_path_factory):
+    """A dual-arm-lift run in two environments (subprocesses): 60 iterations of one step in each (30-step
+    episodes), updates from step 31, checkpoints (and buffer) at steps 60 and 120, evaluations at 60 and 120."""
+    tmp_path = tmp_path_factory.mktemp("two_env_run")
+    args = dict(num_envs=2, learning_starts=30, save_model=True, save_buffer=True, save_interval=50, eval_frequency=60)
+    return sac_fulldec.main(tiny_args(tmp_path, **args)), args
+
+
+def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(two_env_run):
+    run_dir, _ = two_env_run
+    logs = scalars(run_dir, without=())
+    assert KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
+    # both environments end their 30-step episodes at steps 60 and 120, each one logged
+    assert [s for s, _ in logs["charts/episodic_return"]] == [60, 60, 120, 120]
+    assert [v for _, v in logs["charts/episodic_length"]] == [30, 30, 30, 30]
+    assert [s for s, _ in logs["losses/qf1_loss"]] == [s for s, _ in logs["losses/actor_loss"]] == [100]
+    assert [s for s, _ in logs["eval/episodic_return"]] == [60, 120]
+    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
+    # the first step at or after 50 at which both environments end an episode: 60
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["step_120.pt", "step_60.pt"]
+    for step, episodes, updates in [(60, [1, 1], 60 - 30), (120, [2, 2], 120 - 30)]:
+        checkpoint = sac_fulldec.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{step}.pt"), "dual-arm-lift")
+        assert checkpoint["episodes"] == episodes and checkpoint["episode_boundary"]
+        # one critic update per environment step once the buffer holds learning_starts=30 transitions ...
+        assert checkpoint["q_optimizer"]["state"][0]["step"].item() == updates
+        # ... and the delayed actor updates follow the update's own step: every second one, two actor steps each
+        assert checkpoint["actor_optimizer"]["state"][0]["step"].item() == updates // 2 * 2
+    buffer = checkpoint["buffer"]
+    obs, next_obs, actions = buffer["observations"].numpy(), buffer["next_observations"].numpy(), buffer["actions"].numpy()
+    assert len(obs) == 120 and buffer["pos"] == 120
+    for k in (0, 1):  # row 2 i + k is environment k's i-th step
+        assert np.array_equal(next_obs[k::2][:29], obs[k::2][1:30])
+        assert not np.allclose(next_obs[k::2][29], obs[k::2][30])  # its second episode starts from a reset
+        assert np.array_equal(next_obs[k::2][30:59], obs[k::2][31:60])
+    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+    assert not np.allclose(actions[-2], actions[-1])  # each environment gets its own policy action
+    assert np.all(np.abs(actions) <= 1.0)
+
+
+def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path, two_env_run):
+    full, args = two_env_run
+    again = sac_fulldec.main(tiny_args(tmp_path / "again", **args))
+    assert scalars(again) == scalars(full)
+    checkpoint = os.path.join(full, "checkpoints", "step_60.pt")
+    resumed = sac_fulldec.main(tiny_args(tmp_path / "resumed", **args, resume=checkpoint))
+    expected = only_after(scalars(full), 60)
+    assert expected["charts/episodic_return"] and expected["losses/qf1_loss"] and expected["eval/episodic_return"]
+    assert scalars(resumed) == expected
+
+
+def test_project_task_runs_with_two_envs(tmp_path):
+    # the asymmetric task: the agents' unequal observation and action slices, cut from a batch of two
+    args = tiny_args(tmp_path, env="dual-arm-lift-asym", num_envs=2, total_timesteps=100, learning_starts=50, max_episode_steps=25,
+                     eval_frequency=100)
+    logs = scalars(sac_fulldec.main(args), without=())
+    assert KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
+    assert [s for s, _ in logs["charts/episodic_return"]] == [50, 50, 100, 100]
+    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
+
+
 def write(path, payload):
     torch.save(payload, path)
     return str(path)
 
 
-@pytest.mark.parametrize("case", ["gymnasium id", "unknown env", "learning never starts", "no hidden units", "other algorithm", "other task"])
+@pytest.mark.parametrize("case", [
+    "gymnasium id", "unknown env", "learning never starts", "no hidden units", "other algorithm", "other task",
+    "no envs", "steps not a multiple of envs",
+])
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, dual_lift_run, case):
     good = os.path.join(dual_lift_run[0], "checkpoints", "step_60.pt")
     overrides, message = {
@@ -282,6 +346,8 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
             r"written by 'sac_single', expected 'sac_fulldec'",
         ),
         "other task": ({"env": "four-arm-lift", "resume": good}, r"for env 'dual-arm-lift', expected 'four-arm-lift'"),
+        "no envs": ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
+        "steps not a multiple of envs": ({"num_envs": 7}, r"--total-timesteps=120 must be a multiple of --num-envs=7"),
     }[case]
     with pytest.raises(ValueError, match=message):
         sac_fulldec.main(tiny_args(tmp_path, **overrides))
