@@ -43,11 +43,17 @@ independent uniform noise, which a smaller latent cannot reconstruct (clas_sac.p
 full observability). The model works on the action rescaled to [-1, 1] (the project's tasks'
 range already; a gymnasium box may differ), and decodes back into the action box.
 
-Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first episode
-end after every `--save-interval` steps and at the end, holding every module (policy, critics
-and targets, encoder, decoder, prior, dynamics model), every optimizer, the temperature, the
-counters, the RNG states and, with `--save-buffer`, the replay buffer; `--resume` continues
-exactly; a run directory holding `INCOMPLETE` is not a finished result.
+`--num-envs N` runs N environments as in sac_single.py (one subprocess each for N > 1, each
+reset with its own episode seeds). Steps are counted per environment: an iteration takes N
+steps and makes N updates of the latent model and, after the warm-up, N SAC updates, each
+numbered by its step, so the warm-up and the update-to-data ratio are the same at any N.
+
+Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first step at
+or after every `--save-interval` steps at which every environment ends an episode, and at the
+end, holding every module (policy, critics and targets, encoder, decoder, prior, dynamics
+model), every optimizer, the temperature, the counters (an episode counter per environment),
+the RNG states and, with `--save-buffer`, the replay buffer; `--resume` continues exactly; a
+run directory holding `INCOMPLETE` is not a finished result.
 """
 
 import os
@@ -70,7 +76,7 @@ from tqdm import tqdm
 import envs  # registers the project's tasks (envs.TASK_IDS) as gymnasium ids
 
 ALGORITHM = "laser_sac"
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: per-environment episode counters (--num-envs)
 
 
 @dataclass
@@ -139,6 +145,8 @@ class Args:
     """evaluate the mean action every this many steps (0: never)"""
     eval_episodes: int = 10
     """episodes per evaluation (the paper: 10)"""
+    num_envs: int = 1
+    """parallel training environments (N > 1: one subprocess each); each iteration takes N steps and N updates"""
 
     # LASER: the latent action model
     latent_dim: int | None = None
@@ -166,7 +174,7 @@ RESUME_MAY_CHANGE = {
 
 
 def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_steps=None):
-    """One environment (not a thunk: there is no vector env), with episode statistics.
+    """One environment with episode statistics (make_vec_env wraps it for training).
 
     With `capture_video` the env renders rgb_array frames and is wrapped (outermost) in
     RecordVideo, which `evaluate` starts and stops; if rendering or moviepy is unavailable,
@@ -191,6 +199,20 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
     env.action_space.seed(seed)
     return env
+
+
+def make_vec_env(env, env_id, num_envs, seed, max_episode_steps=None):
+    """The training environments: `env` itself for one (SyncVectorEnv, in this process), else
+    `num_envs` new ones, one subprocess each (AsyncVectorEnv). No autoreset: the loop resets each
+    environment itself, with its own episode seeds."""
+    mode = gym.vector.AutoresetMode.DISABLED
+    if num_envs == 1:
+        vec_env = gym.vector.SyncVectorEnv([lambda: env], autoreset_mode=mode)
+    else:
+        env_fn = lambda: make_env(env_id, seed, max_episode_steps=max_episode_steps)  # noqa: E731
+        vec_env = gym.vector.AsyncVectorEnv([env_fn] * num_envs, autoreset_mode=mode)
+    vec_env.action_space.seed(seed)
+    return vec_env
 
 
 def episode_seed(seed, stream, episode):
@@ -368,14 +390,17 @@ class ReplayBuffer:
     def size(self):
         return self.buffer_size if self.full else self.pos
 
-    def add(self, obs, next_obs, action, reward, termination):
-        self.observations[self.pos] = torch.as_tensor(obs, dtype=torch.float32)
-        self.next_observations[self.pos] = torch.as_tensor(next_obs, dtype=torch.float32)
-        self.actions[self.pos] = torch.as_tensor(action, dtype=torch.float32)
-        self.rewards[self.pos] = float(reward)
-        self.terminations[self.pos] = float(termination)
-        self.pos = (self.pos + 1) % self.buffer_size
-        self.full = self.full or self.pos == 0
+    def add(self, obs, next_obs, actions, rewards, terminations):
+        """One transition per environment: row k of every argument is environment k's."""
+        n = len(rewards)
+        idx = torch.arange(self.pos, self.pos + n, device=self.device) % self.buffer_size
+        self.observations[idx] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        self.next_observations[idx] = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
+        self.actions[idx] = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+        self.rewards[idx] = torch.as_tensor(rewards, dtype=torch.float32, device=self.device).view(-1, 1)
+        self.terminations[idx] = torch.as_tensor(terminations, dtype=torch.float32, device=self.device).view(-1, 1)
+        self.full = self.full or self.pos + n >= self.buffer_size
+        self.pos = (self.pos + n) % self.buffer_size
 
     def sample(self, batch_size):
         idx = torch.randint(0, self.size, (batch_size,), device=self.device)  # with replacement, as SB3/CleanRL
@@ -478,9 +503,14 @@ def check_args(args):
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
     for name in ("policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
-                 "model_hidden_dim", "latent_dim", "decoder_std"):
+                 "num_envs", "model_hidden_dim", "latent_dim", "decoder_std"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.total_timesteps % args.num_envs:
+        raise ValueError(
+            f"--total-timesteps={args.total_timesteps} must be a multiple of --num-envs={args.num_envs}: "
+            "every iteration takes one step in each environment"
+        )
     if args.eval_frequency < 0:
         raise ValueError(f"--eval-frequency must be >= 0 (0: no evaluation), got {args.eval_frequency}")
     if args.max_episode_steps is not None and args.max_episode_steps <= 0:
@@ -519,20 +549,20 @@ def load_checkpoint(path, env_id=None, device="cpu"):
     return checkpoint
 
 
-def get_rng_state(env):
-    """Every RNG the training draws from, as tensors, lists and ints (loadable with weights_only=True)."""
+def get_rng_state(vec_env):
+    """Every RNG the training draws from, as tensors, lists and ints (loadable with weights_only=True).
+    Not the environments' own: each episode starts from a seeded reset, which reseeds them."""
     np_state = np.random.get_state()
     return {
         "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
         "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "env": env.unwrapped.np_random.bit_generator.state,
-        "action_space": env.action_space.np_random.bit_generator.state,
+        "action_space": vec_env.action_space.np_random.bit_generator.state,
     }
 
 
-def set_rng_state(state, env):
+def set_rng_state(state, vec_env):
     version, internal, gauss = state["python"]
     random.setstate((version, tuple(internal), gauss))
     name, keys, *rest = state["numpy"]
@@ -540,8 +570,7 @@ def set_rng_state(state, env):
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-    env.unwrapped.np_random.bit_generator.state = state["env"]
-    env.action_space.np_random.bit_generator.state = state["action_space"]
+    vec_env.action_space.np_random.bit_generator.state = state["action_space"]
 
 
 def main(args: Args) -> str:
@@ -579,11 +608,12 @@ def main(args: Args) -> str:
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
-    env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)
+    env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
     if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
         raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
     if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
         raise ValueError(f"--env {args.env!r}: LASER needs a bounded action box (uniform warm-up, tanh decoder), got {env.action_space}")
+    vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
 
     # LASER: one latent policy on the full observation, the latent action model; critics on the original actions
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
@@ -614,7 +644,8 @@ def main(args: Args) -> str:
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # stores u, not v: latent actions would go stale
 
-    global_step, episode = 0, 0  # environment steps taken; index of the current training episode
+    global_step = 0  # environment steps taken, in all environments together
+    episodes = [0] * args.num_envs  # index of each environment's current episode among its own
     if checkpoint is not None:
         for name, module in [("policy", policy), ("model", model), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target),
                              ("qf2_target", qf2_target), ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer),
@@ -625,13 +656,13 @@ def main(args: Args) -> str:
                 log_alpha.copy_(checkpoint["log_alpha"])
             a_optimizer.load_state_dict(checkpoint["a_optimizer"])
             alpha = log_alpha.exp().detach()
-        global_step, episode = checkpoint["global_step"], checkpoint["episode"]
+        global_step, episodes = checkpoint["global_step"], checkpoint["episodes"]
         if checkpoint["buffer"] is not None:
             rb.load_state_dict(checkpoint["buffer"])
         else:
             warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
         if not checkpoint["episode_boundary"]:
-            warnings.warn(f"{args.resume} was taken mid-episode: that episode restarts, not an exact resume")
+            warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
         run_name = checkpoint["run_name"]
     else:
         run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -657,44 +688,51 @@ def main(args: Args) -> str:
         eval_env = make_env(args.env, args.seed, args.capture_video, os.path.join(run_dir, "videos"), args.max_episode_steps)
 
     # TRY NOT TO MODIFY: start the game
-    obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
+    # environment k's j-th episode is episode j * N + k of the run: seeded, so reproducible after a resume
+    seeds = lambda: [episode_seed(args.seed, 0, j * args.num_envs + k) for k, j in enumerate(episodes)]  # noqa: E731
+    obs, _ = vec_env.reset(seed=seeds())
     if checkpoint is not None:
-        set_rng_state(checkpoint["rng"], env)  # last: everything above drew from freshly seeded RNGs
+        set_rng_state(checkpoint["rng"], vec_env)  # last: everything above drew from freshly seeded RNGs
     next_save = (global_step // args.save_interval + 1) * args.save_interval
     start_step, start_time, last_return = global_step, time.time(), float("nan")
     progress = tqdm(total=args.total_timesteps, initial=global_step, desc=run_name, dynamic_ncols=True)
-    for global_step in range(global_step + 1, args.total_timesteps + 1):  # global_step counts this step too
+    # global_step counts this iteration's steps too: one in each of the N environments
+    for global_step in range(global_step + args.num_envs, args.total_timesteps + 1, args.num_envs):
         # ALGO LOGIC: put action logic here
         if global_step <= args.warmup_steps:  # warm-up: uniform actions, the latent model learns from them
-            action = env.action_space.sample()
+            actions = vec_env.action_space.sample()
         else:  # sample v from the latent policy, decode it to u
             with torch.no_grad():
-                _, action = act(policy, model, torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
-            action = action[0].cpu().numpy()
+                _, actions = act(policy, model, torch.as_tensor(obs, dtype=torch.float32, device=device))
+            actions = actions.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
-        next_obs, reward, termination, truncation, info = env.step(action)
+        next_obs, rewards, terminations, truncations, infos = vec_env.step(actions)
 
-        # A plain env: on truncation `next_obs` is the true last observation, and we reset below
+        # No autoreset: on truncation `next_obs` is the true last observation, and we reset below
         # ourselves, so no transition pairs a final observation with a reset one. (gymnasium 1.x's
-        # SyncVectorEnv, CleanRL's choice, autoresets in NEXT_STEP mode: the step after a done
-        # returns the reset observation, and that transition would have to be skipped.)
+        # default NEXT_STEP autoreset, CleanRL's setting, returns the reset observation at the step
+        # after a done, and that transition would have to be skipped.)
         # Only `termination` stops the bootstrap: a time limit is not a terminal state.
-        rb.add(obs, next_obs, action, reward, termination)
+        rb.add(obs, next_obs, actions, rewards, terminations)
 
         # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
         obs = next_obs
 
-        episode_ended = termination or truncation
-        if episode_ended:
-            last_return = float(info["episode"]["r"])
-            writer.add_scalar("charts/episodic_return", last_return, global_step)
-            writer.add_scalar("charts/episodic_length", int(info["episode"]["l"]), global_step)
-            episode += 1
-            obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))  # seeded: reproducible after a resume
+        dones = terminations | truncations
+        if dones.any():
+            for k in np.flatnonzero(dones):
+                last_return = float(infos["episode"]["r"][k])
+                writer.add_scalar("charts/episodic_return", last_return, global_step)
+                writer.add_scalar("charts/episodic_length", int(infos["episode"]["l"][k]), global_step)
+                episodes[k] += 1
+            obs, _ = vec_env.reset(seed=seeds(), options={"reset_mask": dones})  # the others keep their obs
 
-        # ALGO LOGIC: training. The latent action model trains at every step, warm-up included.
-        if rb.size >= args.batch_size:
+        # ALGO LOGIC: training, one update per environment step: N per iteration, numbered by the steps.
+        # The latent action model trains at every step, warm-up included, once the buffer holds a batch.
+        for update_step in range(global_step - args.num_envs + 1, global_step + 1):
+            if not rb.full and rb.size - (global_step - update_step) < args.batch_size:  # the size after update_step's row
+                continue
             data = rb.sample(args.batch_size)
             # ELBO, paper eq. (elbo_posg): E_q[log p(u | o, v)] - KL(q(v | o, u) || p(v | o))
             reconstruction, kl, decoded, v = model.elbo_terms(data.observations, data.actions)
@@ -707,16 +745,17 @@ def main(args: Args) -> str:
             model_loss.backward()
             model_optimizer.step()
 
-            if global_step % 100 == 0:  # .item() waits for the device: only here
-                writer.add_scalar("losses/elbo", (reconstruction - kl).mean().item(), global_step)
-                writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), global_step)  # negative log-likelihood
-                writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), global_step)
-                writer.add_scalar("losses/kl", kl.mean().item(), global_step)
+            if update_step % 100 == 0:  # .item() waits for the device: only here
+                writer.add_scalar("losses/elbo", (reconstruction - kl).mean().item(), update_step)
+                writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), update_step)  # negative log-likelihood
+                writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), update_step)
+                writer.add_scalar("losses/kl", kl.mean().item(), update_step)
                 if model.dynamics is not None:
-                    writer.add_scalar("losses/dynamics", dynamics_loss.item(), global_step)
+                    writer.add_scalar("losses/dynamics", dynamics_loss.item(), update_step)
 
-        # SAC in latent space, after the warm-up. `rb.size`: after a resume without the buffer, refill first.
-        if global_step > args.warmup_steps and rb.size >= args.batch_size:
+            # SAC in latent space, after the warm-up. `rb.size` above: after a resume without the buffer, refill first.
+            if update_step <= args.warmup_steps:
+                continue
             with torch.no_grad():
                 next_latents, next_log_pi, _ = policy.get_action(data.next_observations)
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
@@ -738,7 +777,7 @@ def main(args: Args) -> str:
             qf_loss.backward()
             q_optimizer.step()
 
-            if global_step % args.policy_frequency == 0:  # TD3-style delayed update
+            if update_step % args.policy_frequency == 0:  # TD3-style delayed update
                 # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
                 qf1.requires_grad_(False)
                 qf2.requires_grad_(False)
@@ -768,30 +807,30 @@ def main(args: Args) -> str:
                 qf2.requires_grad_(True)
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
-            if global_step % args.target_network_frequency == 0:
+            if update_step % args.target_network_frequency == 0:
                 with torch.no_grad():
                     for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
                         target_param.lerp_(param, args.tau)
                     for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
                         target_param.lerp_(param, args.tau)
 
-            if global_step % 100 == 0:  # .item() waits for the device: only here
-                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
-                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
-                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
-                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
-                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)  # mean of the two, as CleanRL
-                writer.add_scalar("losses/alpha", alpha.item(), global_step)
-                if global_step % args.policy_frequency == 0:  # the actor was updated at this very step
-                    writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+            if update_step % 100 == 0:  # .item() waits for the device: only here
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), update_step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), update_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), update_step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), update_step)
+                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, update_step)  # mean of the two, as CleanRL
+                writer.add_scalar("losses/alpha", alpha.item(), update_step)
+                if update_step % args.policy_frequency == 0:  # the actor was updated at this very step
+                    writer.add_scalar("losses/actor_loss", actor_loss.item(), update_step)
                     if args.autotune:
-                        writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
-        if global_step % 100 == 0:
+                        writer.add_scalar("losses/alpha_loss", alpha_loss.item(), update_step)
+        if global_step % 100 < args.num_envs:  # the first iteration at or after each multiple of 100
             sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/SPS", sps, global_step)
             progress.set_postfix(SPS=sps, episodic_return=f"{last_return:.1f}", refresh=False)
 
-        if eval_env is not None and global_step % args.eval_frequency == 0:
+        if eval_env is not None and global_step % args.eval_frequency < args.num_envs:
             eval_return, success_rate, trace = evaluate(
                 policy, model, eval_env, args.eval_episodes, args.seed, device,
                 video_name=f"eval-step-{global_step}", record=True,
@@ -803,8 +842,9 @@ def main(args: Args) -> str:
                 os.makedirs(os.path.join(run_dir, "latents"), exist_ok=True)
                 np.savez(os.path.join(run_dir, "latents", f"step_{global_step}.npz"), **trace)
 
-        # checkpoint at the first episode end at or after each save interval (exact resume), and at the end
-        if args.save_model and ((episode_ended and global_step >= next_save) or global_step == args.total_timesteps):
+        # checkpoint at the first step at or after each save interval at which every environment's
+        # episode ends (exact resume), and at the end
+        if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
             save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
                 "algorithm": ALGORITHM,
                 "format": CHECKPOINT_FORMAT,
@@ -812,8 +852,8 @@ def main(args: Args) -> str:
                 "args": asdict(args),
                 "run_name": run_name,
                 "global_step": global_step,
-                "episode": episode,
-                "episode_boundary": bool(episode_ended),
+                "episodes": episodes,
+                "episode_boundary": bool(dones.all()),
                 "policy": policy.state_dict(),
                 "model": model.state_dict(),
                 "qf1": qf1.state_dict(),
@@ -825,13 +865,14 @@ def main(args: Args) -> str:
                 "model_optimizer": model_optimizer.state_dict(),
                 "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
                 "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                "rng": get_rng_state(env),
+                "rng": get_rng_state(vec_env),
                 "buffer": rb.state_dict() if args.save_buffer else None,
             })
             next_save = (global_step // args.save_interval + 1) * args.save_interval
-        progress.update()
+        progress.update(args.num_envs)
 
     progress.close()
+    vec_env.close()
     env.close()
     if eval_env is not None:
         eval_env.close()

@@ -626,8 +626,8 @@ def main(args: Args) -> str:
         # ALGO LOGIC: training, one update per environment step: N per iteration, numbered by the steps.
         # `rb.size`, not global_step: after a resume without the buffer, refill first.
         for update_step in range(global_step - args.num_envs + 1, global_step + 1):
-            if rb.size <= args.learning_starts:
-                break
+            if not rb.full and rb.size - (global_step - update_step) <= args.learning_starts:  # the size after update_step's row
+                continue
             data = rb.sample(args.batch_size)
             with torch.no_grad():
                 # the agents' next actions u'_i ~ pi_i(. | o'_i, o'_c), jointly: (batch, act_dim), log-probs (batch, n_agents)

@@ -10,7 +10,7 @@ import torch
 
 import clas_sac
 import envs
-from helpers import scalars
+from helpers import only_after, scalars
 
 KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -236,6 +236,8 @@ def test_save_latents_writes_the_evaluation_episode(tmp_path):
     ({"observability": "full", "latent_agent_dim": 4}, r"--latent-agent-dim=4 .* only with --observability partial"),
     ({"latent_shared_dim": 0}, r"--latent-shared-dim must be positive, got 0"),
     ({"kl_weight": -1.0}, r"--kl-weight >= 0"),
+    ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
+    ({"num_envs": 7}, r"--total-timesteps=120 must be a multiple of --num-envs=7"),
 ])
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
@@ -258,3 +260,44 @@ def test_evaluation_does_not_change_training(tmp_path):
     assert "eval/episodic_return" in with_eval
     del with_eval["eval/episodic_return"], with_eval["eval/success_rate"]
     assert with_eval == without_eval
+
+
+def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path):
+    run_dir = clas_sac.main(tiny_args(tmp_path, num_envs=2, eval_frequency=120, save_model=True, save_buffer=True))
+    logs = scalars(run_dir, without=())
+    assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
+    # 60 iterations of one step in each environment: both end their 30-step episodes at steps 60 and 120
+    assert [s for s, _ in logs["charts/episodic_return"]] == [60, 60, 120, 120]
+    assert [v for _, v in logs["charts/episodic_length"]] == [30, 30, 30, 30]
+    assert [s for s, _ in logs["losses/elbo"]] == [100] and [s for s, _ in logs["losses/actor_loss"]] == [100]
+    assert [s for s, _ in logs["eval/episodic_return"]] == [120]
+    checkpoint = clas_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
+    assert checkpoint["episodes"] == [2, 2]
+    # one update per environment step: of the latent model from the step the buffer holds a batch (16) on,
+    # of SAC after the 60 warm-up steps (the actor: policy_frequency=2 steps at every second step)
+    assert checkpoint["model_optimizer"]["state"][0]["step"].item() == 120 - 16 + 1
+    assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 120 - 60
+    assert checkpoint["actor_optimizer"]["state"][0]["step"].item() == 120 - 60
+    buffer = checkpoint["buffer"]
+    obs, next_obs = buffer["observations"].numpy(), buffer["next_observations"].numpy()
+    assert len(obs) == 120
+    for k in (0, 1):  # row 2 i + k is environment k's i-th step
+        assert np.array_equal(next_obs[k::2][:29], obs[k::2][1:30])
+        assert not np.allclose(next_obs[k::2][29], obs[k::2][30])  # its second episode starts from a reset
+    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+
+
+def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
+    # 20-step episodes: both environments end theirs at steps 40, 80 and 120
+    common = dict(num_envs=2, max_episode_steps=20, save_model=True, save_buffer=True, save_interval=50, eval_frequency=60)
+    full = clas_sac.main(tiny_args(tmp_path / "full", **common))
+    again = clas_sac.main(tiny_args(tmp_path / "again", **common))
+    assert scalars(again) == scalars(full)
+    # the first step at or after 50 at which both environments end an episode: 80, after the warm-up
+    assert sorted(os.listdir(os.path.join(full, "checkpoints"))) == ["step_120.pt", "step_80.pt"]
+    resumed = clas_sac.main(tiny_args(tmp_path / "resumed", **common, resume=os.path.join(full, "checkpoints", "step_80.pt")))
+    expected = only_after(scalars(full), 80)
+    assert expected["charts/episodic_return"] and expected["losses/actor_loss"] and expected["losses/elbo"]
+    assert expected["eval/episodic_return"]
+    assert scalars(resumed) == expected

@@ -227,6 +227,47 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
     assert not os.path.exists(os.path.join(resumed, "INCOMPLETE"))
 
 
+def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path):
+    run_dir = laser_sac.main(tiny_args(tmp_path, num_envs=2, eval_frequency=120, save_model=True, save_buffer=True))
+    logs = scalars(run_dir, without=())
+    assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
+    # 60 iterations of one step in each environment: both end their 30-step episodes at steps 60 and 120
+    assert [s for s, _ in logs["charts/episodic_return"]] == [60, 60, 120, 120]
+    assert [v for _, v in logs["charts/episodic_length"]] == [30, 30, 30, 30]
+    assert [s for s, _ in logs["losses/elbo"]] == [100] and [s for s, _ in logs["losses/actor_loss"]] == [100]
+    assert [s for s, _ in logs["eval/episodic_return"]] == [120]
+    checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
+    assert checkpoint["episodes"] == [2, 2]
+    # one update per environment step: of the latent model from the step the buffer holds a batch (16) on,
+    # of SAC after the 60 warm-up steps (the actor: policy_frequency=2 steps at every second step)
+    assert checkpoint["model_optimizer"]["state"][0]["step"].item() == 120 - 16 + 1
+    assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 120 - 60
+    assert checkpoint["actor_optimizer"]["state"][0]["step"].item() == 120 - 60
+    buffer = checkpoint["buffer"]
+    obs, next_obs = buffer["observations"].numpy(), buffer["next_observations"].numpy()
+    assert len(obs) == 120
+    for k in (0, 1):  # row 2 i + k is environment k's i-th step
+        assert np.array_equal(next_obs[k::2][:29], obs[k::2][1:30])
+        assert not np.allclose(next_obs[k::2][29], obs[k::2][30])  # its second episode starts from a reset
+    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+
+
+def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
+    # 20-step episodes: both environments end theirs at steps 40, 80 and 120
+    common = dict(num_envs=2, max_episode_steps=20, save_model=True, save_buffer=True, save_interval=50, eval_frequency=60)
+    full = laser_sac.main(tiny_args(tmp_path / "full", **common))
+    again = laser_sac.main(tiny_args(tmp_path / "again", **common))
+    assert scalars(again) == scalars(full)
+    # the first step at or after 50 at which both environments end an episode: 80, after the warm-up
+    assert sorted(os.listdir(os.path.join(full, "checkpoints"))) == ["step_120.pt", "step_80.pt"]
+    resumed = laser_sac.main(tiny_args(tmp_path / "resumed", **common, resume=os.path.join(full, "checkpoints", "step_80.pt")))
+    expected = only_after(scalars(full), 80)
+    assert expected["charts/episodic_return"] and expected["losses/actor_loss"] and expected["losses/elbo"]
+    assert expected["eval/episodic_return"]
+    assert scalars(resumed) == expected
+
+
 class UnboundedEnv(gym.Env):
     """A tiny env whose action box is unbounded: no uniform warm-up, no tanh decoder."""
 
@@ -252,6 +293,7 @@ def write(path, payload):
 
 @pytest.mark.parametrize("case", [
     "unknown env", "unbounded actions", "warm-up never ends", "no latent", "negative dynamics weight", "other algorithm",
+    "no envs", "steps not a multiple of envs",
 ])
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, case):
     overrides, message = {
@@ -264,6 +306,8 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
             {"resume": write(tmp_path / "clas.pt", {"algorithm": "clas_sac", "format": 1, "env_id": "dual-arm-lift"})},
             r"written by 'clas_sac', expected 'laser_sac'",
         ),
+        "no envs": ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
+        "steps not a multiple of envs": ({"num_envs": 7}, r"--total-timesteps=120 must be a multiple of --num-envs=7"),
     }[case]
     with pytest.raises(ValueError, match=message):
         laser_sac.main(tiny_args(tmp_path, **overrides))

@@ -180,7 +180,9 @@ def test_time_limit_is_not_stored_as_termination(tmp_path):
 
 
 def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path):
-    run_dir = sac_single.main(tiny_args(tmp_path, total_timesteps=600, num_envs=2, eval_frequency=300, save_model=True, save_buffer=True))
+    run_dir = sac_single.main(tiny_args(
+        tmp_path, total_timesteps=600, learning_starts=101, num_envs=2, eval_frequency=300, save_model=True, save_buffer=True,
+    ))
     logs = scalars(run_dir, without=())
     assert TRAIN_KEYS | {"eval/episodic_return"} <= set(logs)
     # 300 iterations of one step in each environment: both end their first 200-step episode at step 400
@@ -191,8 +193,9 @@ def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_pat
     assert [s for s, _ in logs["eval/episodic_return"]] == [300, 600]
     checkpoint = sac_single.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_600.pt"), "Pendulum-v1")
     assert checkpoint["episodes"] == [1, 1]
-    # one critic update per environment step once the buffer holds learning_starts=100 transitions
-    assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 600 - 100
+    # one critic update per environment step after the first learning_starts=101 (an odd one: the updates of
+    # an iteration are counted one by one, step 102 updates and step 101, taken in the same iteration, does not)
+    assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 600 - 101
     buffer = checkpoint["buffer"]
     obs, next_obs = buffer["observations"].numpy(), buffer["next_observations"].numpy()
     assert len(obs) == 600
