@@ -170,10 +170,12 @@ class _LeanJointVelocity:
         self.derr_buf[self.derr_ptr] = derr
         self.derr_size = min(self.derr_size + 1, 5)
         self.summed_err = np.where(self.saturated, self.summed_err, self.summed_err + err)  # anti-windup
-        torques = self.kp * err + self.ki * self.summed_err + self.kd * np.mean(self.derr_buf[:self.derr_size], axis=0)
+        # np.mean's and np.clip's own arithmetic (sum then divide; max then min), without their Python wrappers
+        derr_mean = np.add.reduce(self.derr_buf[:self.derr_size], axis=0) / self.derr_size
+        torques = self.kp * err + self.ki * self.summed_err + self.kd * derr_mean
         torques = torques + data.qfrc_bias[self.qvel]
-        clipped = np.clip(torques, self.low, self.high)
-        self.saturated = np.repeat(np.logical_or.reduceat(clipped != torques, self.robot_starts), self.robot_sizes)
+        clipped = np.minimum(np.maximum(torques, self.low), self.high)
+        self.saturated = np.logical_or.reduceat(clipped != torques, self.robot_starts).repeat(self.robot_sizes)
         data.ctrl[self.ctrl] = clipped
 
 
