@@ -24,20 +24,21 @@ Differences from CleanRL's SAC, all on purpose:
 - Checkpoints and exact resume (`--save-model`, `--save-buffer`, `--resume`).
 
 Checkpoints (`--save-model`) are written to `{runs_dir}/{run_name}/checkpoints/step_{N}.pt`
-at the first episode end at or after every `--save-interval` steps, and at the last step.
-Each holds: the actor, both critics and both target critics, the three Adam optimizers,
-log-alpha, the step and episode counters, the Args, and the RNG states (python, numpy, torch,
-the environment's `np_random` and its action space's). With `--save-buffer` it also holds the
-replay buffer. Not stored: the simulator's state (MuJoCo has no portable snapshot of a
-robosuite task), which is why checkpoints are taken at episode boundaries: the next episode
-starts from `reset(seed=...)`, so a resumed run takes exactly the same steps as an
-uninterrupted one (with N > 1 environments: a step at which all of them end an episode,
-which for tasks without terminal states, like the project's, is every episode end). `--resume PATH` continues the run in its own run directory (TensorBoard
-events logged after the checkpoint by the interrupted process are purged) and gives identical
-numbers if the checkpoint holds the buffer and was taken at an episode boundary. Without the
-buffer, training continues from an empty buffer (refilled with `--learning-starts` policy
-steps before updates resume); from the end-of-run checkpoint, which may be mid-episode, the
-partial episode is restarted. Both cases warn. A run directory that holds a file `INCOMPLETE`
+at the first step at or after every `--save-interval` steps at which every environment ends an
+episode (for tasks without terminal states, like the project's, the first episode end), and at
+the last step. Each holds: the actor, both critics and both target critics, the three Adam
+optimizers, log-alpha, the step counter and one episode counter per environment, the Args, and
+the RNG states (python, numpy, torch, the vector env's action space; not the environments'
+own, which every seeded reset reseeds). With `--save-buffer` it also holds the replay buffer.
+Not stored: the simulator's state (MuJoCo has no portable snapshot of a robosuite task), which
+is why checkpoints are taken at episode boundaries: the next episodes start from
+`reset(seed=...)`, so a resumed run takes exactly the same steps as an uninterrupted one.
+`--resume PATH` continues the run in its own run directory (TensorBoard events logged after
+the checkpoint by the interrupted process are purged) and gives identical numbers if the
+checkpoint holds the buffer and was taken at an episode boundary. Without the buffer,
+training continues from an empty buffer (refilled with `--learning-starts` policy steps
+before updates resume); from the end-of-run checkpoint, which may be mid-episode, the
+episodes under way are restarted. Both cases warn. A run directory that holds a file `INCOMPLETE`
 is not a finished result: the run is still going, crashed or was interrupted.
 """
 
