@@ -1,7 +1,7 @@
 """Speed of the project, measured side by side in one process and printed as Markdown tables.
 
-    python bench.py            # every table: 6 minutes on the project's 2-core CPU, the other core busy
-    python bench.py --quick    # fewer and shorter repetitions: under 2 minutes
+    python bench.py            # every table: about 12 minutes on the project's 2-core CPU (9 of them the train table)
+    python bench.py --quick    # fewer and shorter repetitions: about 3.5 minutes
     python bench.py --tables update --updates 400
 
 (a) `env`: env steps/s of each task: the lean step (the default), robosuite's step
@@ -51,7 +51,7 @@ MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 @dataclass
 class Args:
     quick: bool = False
-    """fewer and shorter repetitions (about 2 minutes): env 3 x 100 steps, 60 updates, 300 training steps, no torch.compile row"""
+    """fewer and shorter repetitions (about 3.5 minutes): env 3 x 100 steps, 60 updates, 300 training steps, no torch.compile row"""
     tables: tuple[Literal["env", "update", "train"], ...] = TABLES
     """which tables to measure"""
     tasks: tuple[str, ...] = envs.TASK_IDS
