@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 import envs
 import laser_sac
-from helpers import only_after, scalars
+from helpers import assert_each_env_rows_chain, only_after, scalars
 
 KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -245,12 +245,8 @@ def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_pat
     assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 120 - 60
     assert checkpoint["actor_optimizer"]["state"][0]["step"].item() == 120 - 60
     buffer = checkpoint["buffer"]
-    obs, next_obs = buffer["observations"].numpy(), buffer["next_observations"].numpy()
-    assert len(obs) == 120
-    for k in (0, 1):  # row 2 i + k is environment k's i-th step
-        assert np.array_equal(next_obs[k::2][:29], obs[k::2][1:30])
-        assert not np.allclose(next_obs[k::2][29], obs[k::2][30])  # its second episode starts from a reset
-    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+    assert len(buffer["observations"]) == 120
+    assert_each_env_rows_chain(buffer, num_envs=2, episode_length=30)
 
 
 def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 import envs
 import sac_fulldec
-from helpers import only_after, scalars
+from helpers import assert_each_env_rows_chain, only_after, scalars
 
 KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -291,13 +291,9 @@ def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(two_env
         # ... and the delayed actor updates follow the update's own step: every second one, two actor steps each
         assert checkpoint["actor_optimizer"]["state"][0]["step"].item() == updates // 2 * 2
     buffer = checkpoint["buffer"]
-    obs, next_obs, actions = buffer["observations"].numpy(), buffer["next_observations"].numpy(), buffer["actions"].numpy()
-    assert len(obs) == 120 and buffer["pos"] == 120
-    for k in (0, 1):  # row 2 i + k is environment k's i-th step
-        assert np.array_equal(next_obs[k::2][:29], obs[k::2][1:30])
-        assert not np.allclose(next_obs[k::2][29], obs[k::2][30])  # its second episode starts from a reset
-        assert np.array_equal(next_obs[k::2][30:59], obs[k::2][31:60])
-    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+    actions = buffer["actions"].numpy()
+    assert len(actions) == 120 and buffer["pos"] == 120
+    assert_each_env_rows_chain(buffer, num_envs=2, episode_length=30)
     assert not np.allclose(actions[-2], actions[-1])  # each environment gets its own policy action
     assert np.all(np.abs(actions) <= 1.0)
 

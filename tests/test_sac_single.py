@@ -14,7 +14,7 @@ import torch
 
 import envs
 import sac_single
-from helpers import only_after, scalars
+from helpers import assert_each_env_rows_chain, only_after, scalars
 
 TRAIN_KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -197,12 +197,8 @@ def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_pat
     # an iteration are counted one by one, step 102 updates and step 101, taken in the same iteration, does not)
     assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 600 - 101
     buffer = checkpoint["buffer"]
-    obs, next_obs = buffer["observations"].numpy(), buffer["next_observations"].numpy()
-    assert len(obs) == 600
-    for k in (0, 1):  # row 2 i + k is environment k's i-th step
-        assert np.array_equal(next_obs[k::2][:199], obs[k::2][1:200])
-        assert not np.allclose(next_obs[k::2][199], obs[k::2][200])  # its second episode starts from a reset
-    assert not np.allclose(obs[0], obs[1])  # the two environments' episodes have their own seeds
+    assert len(buffer["observations"]) == 600
+    assert_each_env_rows_chain(buffer, num_envs=2, episode_length=200)
 
 
 def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
