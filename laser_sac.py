@@ -45,8 +45,9 @@ range already; a gymnasium box may differ), and decodes back into the action box
 
 `--num-envs N` runs N environments as in sac_single.py (one subprocess each for N > 1, each
 reset with its own episode seeds). Steps are counted per environment: an iteration takes N
-steps and makes N updates of the latent model and, after the warm-up, N SAC updates, each
-numbered by its step, so the warm-up and the update-to-data ratio are the same at any N.
+steps, then the updates their schedule asks for (--train-frequency, --gradient-steps, as in
+sac_single.py): of the latent model throughout and, after the warm-up, of SAC; the warm-up, the
+schedule and the update-to-data ratio are the same at any N.
 
 Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first step at
 or after every `--save-interval` steps at which every environment ends an episode, and at the
@@ -131,10 +132,14 @@ class Args:
     """the learning rate of the policy network optimizer (Haarnoja et al. 2018, Table 1)"""
     q_lr: float = 3e-4
     """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
+    train_frequency: int = 1
+    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with --gradient-steps 2)"""
+    gradient_steps: int = 1
+    """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
     policy_frequency: int = 2
-    """the frequency of training policy (delayed, then that many updates at once: CleanRL's default)"""
+    """the frequency of training policy, in gradient updates (delayed, then that many updates at once: CleanRL's default)"""
     target_network_frequency: int = 1
-    """the frequency of updates for the target networks (Haarnoja et al. 2018, Table 1)"""
+    """the frequency of updates for the target networks, in gradient updates (Haarnoja et al. 2018, Table 1)"""
     alpha: float = 0.2
     """entropy regularization coefficient (used only without --autotune)"""
     autotune: bool = True
@@ -146,7 +151,7 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation (the paper: 10)"""
     num_envs: int = 1
-    """parallel training environments (N > 1: one subprocess each); each iteration takes N steps and N updates"""
+    """parallel training environments (N > 1: one subprocess each); each iteration takes N steps, then their updates"""
 
     # LASER: the latent action model
     latent_dim: int | None = None
@@ -213,6 +218,16 @@ def make_vec_env(env, env_id, num_envs, seed, max_episode_steps=None):
         vec_env = gym.vector.AsyncVectorEnv([env_fn] * num_envs, autoreset_mode=mode)
     vec_env.action_space.seed(seed)
     return vec_env
+
+
+def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
+    """The gradient updates due after environment steps first_step..last_step, as (step, update number) pairs:
+    `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
+    Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
+    --policy-frequency and --target-network-frequency count these numbers."""
+    return [(step, (step // train_frequency - 1) * gradient_steps + g)
+            for step in range(first_step, last_step + 1) if step % train_frequency == 0
+            for g in range(1, gradient_steps + 1)]
 
 
 def episode_seed(seed, stream, episode):
@@ -502,7 +517,7 @@ def check_args(args):
         raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
-    for name in ("policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
+    for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
                  "num_envs", "model_hidden_dim", "latent_dim", "decoder_std"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -728,10 +743,11 @@ def main(args: Args) -> str:
                 episodes[k] += 1
             obs, _ = vec_env.reset(seed=seeds(), options={"reset_mask": dones})  # the others keep their obs
 
-        # ALGO LOGIC: training, one update per environment step: N per iteration, numbered by the steps.
-        # The latent action model trains at every step, warm-up included, once the buffer holds a batch.
-        for update_step in range(global_step - args.num_envs + 1, global_step + 1):
-            if not rb.full and rb.size - (global_step - update_step) < args.batch_size:  # the size after update_step's row
+        # ALGO LOGIC: training: --gradient-steps updates after every --train-frequency-th step, those of this
+        # iteration's N steps in order. The latent action model trains at every update, warm-up included,
+        # once the buffer holds a batch.
+        for step, update_step in scheduled_updates(global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps):
+            if not rb.full and rb.size - (global_step - step) < args.batch_size:  # the size after step's row
                 continue
             data = rb.sample(args.batch_size)
             # ELBO, paper eq. (elbo_posg): E_q[log p(u | o, v)] - KL(q(v | o, u) || p(v | o))
@@ -746,15 +762,15 @@ def main(args: Args) -> str:
             model_optimizer.step()
 
             if update_step % 100 == 0:  # .item() waits for the device: only here
-                writer.add_scalar("losses/elbo", (reconstruction - kl).mean().item(), update_step)
-                writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), update_step)  # negative log-likelihood
-                writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), update_step)
-                writer.add_scalar("losses/kl", kl.mean().item(), update_step)
+                writer.add_scalar("losses/elbo", (reconstruction - kl).mean().item(), step)
+                writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), step)  # negative log-likelihood
+                writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), step)
+                writer.add_scalar("losses/kl", kl.mean().item(), step)
                 if model.dynamics is not None:
-                    writer.add_scalar("losses/dynamics", dynamics_loss.item(), update_step)
+                    writer.add_scalar("losses/dynamics", dynamics_loss.item(), step)
 
             # SAC in latent space, after the warm-up. `rb.size` above: after a resume without the buffer, refill first.
-            if update_step <= args.warmup_steps:
+            if step <= args.warmup_steps:
                 continue
             with torch.no_grad():
                 next_latents, next_log_pi, _ = policy.get_action(data.next_observations)
@@ -815,16 +831,16 @@ def main(args: Args) -> str:
                         target_param.lerp_(param, args.tau)
 
             if update_step % 100 == 0:  # .item() waits for the device: only here
-                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), update_step)
-                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), update_step)
-                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), update_step)
-                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), update_step)
-                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, update_step)  # mean of the two, as CleanRL
-                writer.add_scalar("losses/alpha", alpha.item(), update_step)
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), step)
+                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, step)  # mean of the two, as CleanRL
+                writer.add_scalar("losses/alpha", alpha.item(), step)
                 if update_step % args.policy_frequency == 0:  # the actor was updated at this very step
-                    writer.add_scalar("losses/actor_loss", actor_loss.item(), update_step)
+                    writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
                     if args.autotune:
-                        writer.add_scalar("losses/alpha_loss", alpha_loss.item(), update_step)
+                        writer.add_scalar("losses/alpha_loss", alpha_loss.item(), step)
         if global_step % 100 < args.num_envs:  # the first iteration at or after each multiple of 100
             sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/SPS", sps, global_step)
