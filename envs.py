@@ -37,7 +37,7 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.objects import PotWithHandlesObject
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils import transform_utils as T
-from robosuite.utils.mjcf_utils import add_to_dict, array_to_string, find_elements, new_element
+from robosuite.utils.mjcf_utils import add_to_dict, array_to_string, find_elements, get_size, new_element
 from robosuite.utils.placement_samplers import UniformRandomSampler
 
 TASK_IDS = ("dual-arm-peg-in-hole", "dual-arm-lift", "four-arm-lift", "dual-arm-lift-asym")
@@ -210,11 +210,42 @@ def lift_reward(d: float, cos_tilt: float) -> tuple[float, dict]:
 # robosuite tasks (robosuite's structure: _load_model, _setup_references, _reset_internal, reward)
 # ---------------------------------------------------------------------------------------------
 class PegInHole(TwoArmPegInHole):
-    """robosuite's TwoArmPegInHole (peg on robot 0, hole on robot 1) with its shaped reward's terms."""
+    """robosuite's TwoArmPegInHole (peg on robot 0, hole on robot 1) with its shaped reward's terms.
+
+    robosuite draws the peg's radius when it builds the model, so only a hard reset (a rebuild, 0.7 s)
+    gives each episode its own radius. A soft reset here draws it the same way instead (the same two
+    draws from the same generator, before the joints' noise) and writes it into the compiled model:
+    the peg's geom sizes and bounds, its body's mass and inertia, then MuJoCo's derived constants
+    (`mj_setConst`). tests/test_envs.py checks the model against a rebuilt one and the trajectories.
+    """
 
     def __init__(self, **kwargs):
         self.reward_terms = {}
         super().__init__(gripper_types=None, reward_shaping=True, reward_scale=1.0, **kwargs)
+
+    def reset(self):
+        if not self.hard_reset:
+            self._redraw_peg()
+        return super().reset()
+
+    def _redraw_peg(self):
+        # as robosuite's _load_model -> CylinderObject(size_min=(r0, L), size_max=(r1, L), rng=self.rng)
+        radius, half_length = get_size(None, (self.peg_radius[1], self.peg_length), (self.peg_radius[0], self.peg_length),
+                                       [0.07, 0.07], [0.03, 0.03], rng=self.rng)
+        self.peg.size = np.array([radius, half_length])
+        model = self.sim.model._model
+        body = self.peg_body_id
+        geoms = np.flatnonzero(model.geom_bodyid == body)
+        model.geom_size[geoms, 0] = radius
+        model.geom_rbound[geoms] = np.hypot(radius, half_length)
+        model.geom_aabb[geoms, 3:5] = radius
+        nodes = slice(model.body_bvhadr[body], model.body_bvhadr[body] + model.body_bvhnum[body])
+        model.bvh_aabb[nodes, 3:5] = radius  # the body's bounding-volume tree: its geoms share one box
+        # a solid cylinder of the collision geom's density (robosuite's CylinderObject: 1000 kg/m^3 by default)
+        mass = self.peg.density * np.pi * radius**2 * 2 * half_length
+        model.body_mass[body] = mass
+        model.body_inertia[body] = [mass * (3 * radius**2 + (2 * half_length) ** 2) / 12] * 2 + [mass * radius**2 / 2]
+        mujoco.mj_setConst(model, mujoco.MjData(model))  # subtree masses, dof_M0, invweights, actuator_acc0, ...
 
     def shared_observation(self) -> np.ndarray:
         """o_c: peg and hole poses (position, quaternion x-y-z-w), the peg-to-hole vector and its length."""
@@ -480,7 +511,7 @@ class RobosuiteTask(gym.Env):
 
     def __init__(self, task: str, force_range: tuple[float, float] | None = None,
                  force_window: tuple[int, int] = FORCE_WINDOW, robots: tuple[str, ...] | None = None,
-                 hard_reset: bool | None = None, lean: bool = True, render_mode: str | None = None,
+                 hard_reset: bool = False, lean: bool = True, render_mode: str | None = None,
                  camera: str | None = None, width: int = 256, height: int = 256):
         if task not in _TASKS:
             raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_IDS)}")
@@ -507,7 +538,7 @@ class RobosuiteTask(gym.Env):
             robots=list(robots), controller_configs=[_controller_config(c) for c in controllers],
             use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render_mode is not None,
             control_freq=CONTROL_FREQ, horizon=HORIZON, ignore_done=True,
-            hard_reset=cls is PegInHole if hard_reset is None else hard_reset)
+            hard_reset=bool(hard_reset))
         # One random stream for the whole task: robosuite's samplers hold a reference to this generator.
         self._np_random = self.sim_env.rng
         self._pot = getattr(self.sim_env, "pot_body_id", None)
@@ -599,9 +630,89 @@ class RobosuiteTask(gym.Env):
         self.sim_env.close()
 
 
+# ---------------------------------------------------------------------------------------------
+# robosuite's own tasks, robots and controllers (robosuite's SAC benchmark), for sac_single.py
+# ---------------------------------------------------------------------------------------------
+class StockRobosuite(gym.Env):
+    """A robosuite environment as robosuite builds it (its robots, controllers, observables and reward),
+    as a gymnasium env: `gym.make("robosuite-TwoArmPegInHole-PandaPanda-OSC_POSE")` (STOCK_IDS), or
+    `gym.make("robosuite-stock", env_name=..., robots=..., controller=...)` with any of its kwargs.
+
+    The flat observation is robosuite 1.0's, which the benchmark ran: `object-state`, then per robot
+    the sine and cosine of its joint positions, its joint velocities, end-effector position and
+    quaternion, and the gripper's joint positions and velocities if it has one (robosuite 1.5's
+    `proprio-state` adds raw joint positions, joint accelerations and a second quaternion: 46 numbers
+    per Panda against 28). The action is robosuite's `action_spec`. `controller` is one of robosuite's part controllers for every arm (BASIC
+    composite; JOINT_VELOCITY through this module's fixed controller, robosuite's crashes). robosuite
+    runs with `ignore_done=True` and the `horizon` is gymnasium's time limit: a truncation, never a
+    termination. `info` carries `success`. Not robosuite's GymWrapper, whose `reset(seed)` seeds numpy's
+    global RNG, which robosuite 1.5 does not draw from: here `reset(seed=k)` reseeds the generator that
+    robosuite's initial-joint noise and placement samplers use, so an episode is fixed by its seed. The
+    model is built once, from `model_seed` (robosuite draws some object sizes at build time, such as
+    TwoArmPegInHole's peg radius); with `hard_reset=True` every reset rebuilds it from the reseeded generator.
+    """
+
+    metadata = {"render_modes": []}
+    # robosuite 1.0's "robot-state", in its order (robots/single_arm.py of that release)
+    ROBOT_KEYS = ("joint_pos_sin", "joint_pos_cos", "joint_vel", "eef_pos", "eef_quat", "gripper_qpos", "gripper_qvel")
+
+    def __init__(self, env_name: str, robots: tuple[str, ...], controller: str = "OSC_POSE", horizon: int = HORIZON,
+                 reward_shaping: bool = True, hard_reset: bool = False, model_seed: int = 0, **make_kwargs):
+        from robosuite.controllers import ALL_PART_CONTROLLERS
+
+        if env_name not in robosuite.ALL_ENVIRONMENTS:
+            raise ValueError(f"unknown robosuite env_name {env_name!r}; valid: {', '.join(robosuite.ALL_ENVIRONMENTS)}")
+        if controller not in ALL_PART_CONTROLLERS:
+            raise ValueError(f"unknown controller {controller!r}; valid: {', '.join(ALL_PART_CONTROLLERS)}")
+        unknown = [r for r in robots if r not in robosuite.ALL_ROBOTS]
+        if unknown:
+            raise ValueError(f"unknown robot(s) {unknown}; valid robots: {sorted(robosuite.ALL_ROBOTS)}")
+        arm = load_part_controller_config(default_controller=controller)
+        if env_name not in ("TwoArmPegInHole", "TwoArmLift") or make_kwargs.get("gripper_types", "default") is not None:
+            arm["gripper"] = {"type": "GRIP"}  # robots with a gripper need its part controller
+        self.sim_env = robosuite.make(
+            env_name, robots=list(robots), controller_configs={"type": "CLAS_BASIC", "body_parts": {"right": arm}},
+            has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True,
+            reward_shaping=reward_shaping, horizon=horizon, hard_reset=hard_reset, ignore_done=True,
+            control_freq=CONTROL_FREQ, seed=model_seed, **make_kwargs)
+        self._np_random = self.sim_env.rng  # robosuite's samplers hold a reference to this generator
+        obs_dict = self.sim_env.reset()
+        self.keys = ["object-state"] + [f"robot{i}_{key}" for i in range(len(robots)) for key in self.ROBOT_KEYS
+                                        if f"robot{i}_{key}" in obs_dict]
+        obs = self._flatten(obs_dict)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, obs.shape, np.float32)
+        low, high = self.sim_env.action_spec
+        self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
+
+    def _flatten(self, obs_dict) -> np.ndarray:
+        return np.concatenate([np.ravel(obs_dict[key]) for key in self.keys]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:  # reseed in place, keeping the generator robosuite's samplers refer to
+            self._np_random.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+            self._np_random_seed = seed
+        return self._flatten(self.sim_env.reset()), {"success": bool(self.sim_env._check_success())}
+
+    def step(self, action):
+        obs_dict, reward, _, _ = self.sim_env.step(np.asarray(action, dtype=np.float64))
+        return self._flatten(obs_dict), float(reward), False, False, {"success": bool(self.sim_env._check_success())}
+
+    def close(self):
+        self.sim_env.close()
+
+
+# The settings of robosuite's published SAC benchmark (shared/reference/README.md): id -> StockRobosuite kwargs.
+STOCK_IDS = {
+    "robosuite-TwoArmPegInHole-PandaPanda-OSC_POSE": {"env_name": "TwoArmPegInHole", "robots": ("Panda", "Panda")},
+    "robosuite-Lift-Panda-OSC_POSE": {"env_name": "Lift", "robots": ("Panda",)},
+}
+
 for _task in TASK_IDS:
     if _task not in gym.registry:
         gym.register(id=_task, entry_point="envs:RobosuiteTask", kwargs={"task": _task}, max_episode_steps=HORIZON)
+for _id, _kwargs in {**STOCK_IDS, "robosuite-stock": {}}.items():
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point="envs:StockRobosuite", kwargs=_kwargs, max_episode_steps=HORIZON)
 
 
 def _speed(step, reset, steps: int = 200, blocks: int = 5) -> float:

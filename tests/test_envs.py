@@ -269,3 +269,62 @@ def test_render_rgb_array():
     frame = env.render()
     assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
     assert frame.std() > 10  # a scene, not a blank buffer
+
+
+# fields of the compiled model that the peg's radius changes (found by comparing two rebuilt models)
+PEG_MODEL_FIELDS = ("geom_size", "geom_rbound", "geom_aabb", "bvh_aabb", "body_mass", "body_inertia", "body_subtreemass",
+                    "body_invweight0", "dof_M0", "dof_invweight0", "actuator_acc0", "cam_poscom0", "light_poscom0")
+
+
+def test_peg_soft_reset_draws_the_radius_a_rebuild_would():
+    rebuilt, soft = make("dual-arm-peg-in-hole", hard_reset=True), make("dual-arm-peg-in-hole")
+    radii = []
+    for seed in (3, 4):
+        obs_rebuilt, _ = rebuilt.reset(seed=seed)
+        obs_soft, _ = soft.reset(seed=seed)
+        peg = soft.unwrapped.sim_env.peg.size
+        np.testing.assert_array_equal(peg, rebuilt.unwrapped.sim_env.peg.size)  # the same draws, in the same order
+        radii.append(peg[0])
+        np.testing.assert_array_equal(obs_soft, obs_rebuilt)  # the joints' noise follows the radius's draws
+        m_rebuilt, m_soft = rebuilt.unwrapped.sim_env.sim.model._model, soft.unwrapped.sim_env.sim.model._model
+        for field in PEG_MODEL_FIELDS:
+            np.testing.assert_allclose(getattr(m_soft, field), getattr(m_rebuilt, field), rtol=1e-12, atol=1e-15, err_msg=field)
+        # float-level differences in the derived constants, grown by the contacts. Measured over 10 seeds x 500
+        # random steps: observations within 1.8e-4 of the rebuilt model's, rewards 1.3e-6, returns 1.5e-7 relative
+        rng = np.random.default_rng(seed)
+        for _ in range(200):
+            action = rng.uniform(-1, 1, soft.action_space.shape)
+            o_soft, r_soft, *_ = soft.step(action)
+            o_rebuilt, r_rebuilt, *_ = rebuilt.step(action)
+            np.testing.assert_allclose(o_soft, o_rebuilt, atol=1e-3)
+            assert r_soft == pytest.approx(r_rebuilt, abs=1e-4)
+    assert abs(radii[0] - radii[1]) > 1e-3  # each episode its own peg: the comparison above can fail
+
+
+def test_stock_robosuite_task_is_robosuites_own_with_the_benchmarks_observation():
+    env = gym.make("robosuite-TwoArmPegInHole-PandaPanda-OSC_POSE")
+    sim_env = env.unwrapped.sim_env
+    assert type(sim_env).__name__ == "TwoArmPegInHole" and sim_env.reward_shaping and not sim_env.hard_reset
+    assert [type(r.composite_controller.part_controllers["right"]).__name__ for r in sim_env.robots] == [
+        "OperationalSpaceController"] * 2
+    # robosuite 1.0's observation: object-state (17) + per Panda sin, cos, joint velocities (7 each), eef pose (7)
+    assert env.observation_space.shape == (17 + 2 * 28,) and env.action_space.shape == (12,)
+    obs, info = env.reset(seed=5)
+    robot0 = obs[17:17 + 28]
+    np.testing.assert_allclose(robot0[:7] ** 2 + robot0[7:14] ** 2, 1.0, rtol=1e-5)  # sin^2 + cos^2
+    np.testing.assert_array_equal(env.reset(seed=5)[0], obs)
+    assert not np.array_equal(env.reset(seed=6)[0], obs)
+    # the reward is robosuite's shaped one, recomputed from the state; the time limit truncates
+    steps, done = 0, False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert reward == pytest.approx(sim_env.reward()) and not terminated and 0 <= reward <= 1
+        steps, done = steps + 1, terminated or truncated
+    assert steps == envs.HORIZON and truncated and "success" in info
+
+
+def test_stock_robosuite_bad_input_names_the_valid_values():
+    with pytest.raises(ValueError, match="unknown controller 'OSC'.*OSC_POSE"):
+        gym.make("robosuite-stock", env_name="TwoArmPegInHole", robots=("Panda", "Panda"), controller="OSC")
+    with pytest.raises(ValueError, match="unknown robosuite env_name 'PegInHoles'.*TwoArmPegInHole"):
+        gym.make("robosuite-stock", env_name="PegInHoles", robots=("Panda",))
