@@ -11,9 +11,10 @@
     against the plain, CleanRL-style update it replaced, at dual-arm-lift's sizes (obs 49,
     action 14, two 256x256 critics, batch 256): each idea alone, all of them (the scripts),
     ideas measured and left out, a profile of where the time goes, and the FLOP bound.
-(c) `train`: training steps/s of every algorithm script on dual-arm-lift after learning starts
-    (the update running at every step), evaluation off, with 1 and 2 environments (`--num-envs`;
-    an iteration takes one step in each and as many updates, so the update-to-data ratio is 1).
+(c) `train`: training steps/s of every algorithm script on dual-arm-lift after learning starts,
+    evaluation off: one update per step (`--num-envs` 1 by default; `--num-envs 1 2` adds a
+    column), and robosuite's SAC benchmark's schedule (2 updates after every 5th step, batch 128);
+    and each script's arithmetic per update step, counted in its own code (FlopCounterMode).
 
 Variants are interleaved round by round and summarised by their median, so a change in the
 machine's load hits them alike: compare ratios within one run, never numbers across runs.
@@ -64,8 +65,8 @@ class Args:
     """update table: rounds; each round runs every variant for --policy-frequency steps (None: 200, --quick 60)"""
     train_steps: int | None = None
     """train table: steps timed after learning starts, per script (None: 1500, --quick 300)"""
-    num_envs: tuple[int, ...] = (1, 2)
-    """train table: the scripts' --num-envs values to time (2 and more: one subprocess per environment)"""
+    num_envs: tuple[int, ...] = (1,)
+    """train table: the scripts' --num-envs values to time at one update per step (2 and more: one subprocess each)"""
     algorithms: tuple[Literal["sac_single", "laser_sac", "clas_sac", "sac_fulldec", "sac_sharedq"], ...] = ALGORITHMS
     """train table: the scripts to time"""
     learning_starts: int | None = None
@@ -373,38 +374,71 @@ def profile(learner, cycle, rounds, policy_frequency, rows):
 
 # (c) training steps/s of the scripts -------------------------------------------------------------
 
-def training_sps(algorithm, args, runs_dir, num_envs=1):
-    """Steps/s of one short training run on dual-arm-lift, from the wall times TensorBoard records
-    with `charts/SPS` (every 100 steps), over the steps after the first 100 updates."""
+# robosuite's SAC benchmark (shared/reference/README.md): 1,000 updates per 2,500 steps, batch 128, its learning rates
+BENCHMARK_SCHEDULE = dict(train_frequency=5, gradient_steps=2, batch_size=128, policy_frequency=1,
+                          target_network_frequency=5, policy_lr=1e-3, q_lr=5e-4)
+
+
+def run_args(algorithm, args, runs_dir, total, learning_starts, **overrides):
+    """Args of a dual-arm-lift run of `algorithm`, evaluation off, learning (LASER, CLAS: SAC) after `learning_starts`."""
     module = __import__(algorithm)
-    fields = module.Args.__dataclass_fields__
-    starts = "warmup_steps" if "warmup_steps" in fields else "learning_starts"
+    starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
+    return module, module.Args(env="dual-arm-lift", seed=args.seed, total_timesteps=total, buffer_size=total + 1,
+                               eval_frequency=0, runs_dir=runs_dir, torch_threads=args.torch_threads,
+                               **{starts: learning_starts}, **overrides)
+
+
+def training_sps(algorithm, args, runs_dir, **overrides):
+    """Steps/s of one short training run on dual-arm-lift, from the wall times TensorBoard records
+    with `charts/SPS` (every 100 steps), over the steps after the first 100 of learning."""
     first = -(-(args.learning_starts + 100) // 100) * 100  # a step that logs charts/SPS
     total = first + -(-args.train_steps // 100) * 100
-    run_args = module.Args(env="dual-arm-lift", seed=args.seed, total_timesteps=total, buffer_size=total + 1,
-                           eval_frequency=0, runs_dir=runs_dir, torch_threads=args.torch_threads, num_envs=num_envs,
-                           **{starts: args.learning_starts})
-    run_dir = module.main(run_args)
+    module, run = run_args(algorithm, args, runs_dir, total, args.learning_starts, **overrides)
+    run_dir = module.main(run)
     accumulator = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
     accumulator.Reload()
     wall = {event.step: event.wall_time for event in accumulator.Scalars("charts/SPS")}
     return (total - first) / (wall[total] - wall[first])
 
 
+def flops_per_update_step(algorithm, args, runs_dir, starts=300, steps=100):
+    """Arithmetic (FLOP, torch.utils.flop_counter) of one environment step with one update (F = G = 1, the
+    scripts' own code): the difference between runs of `starts` + `steps` and `starts` + 2 `steps` steps,
+    over `steps`. It includes choosing the action (a batch of one: under 1% of the update)."""
+    counts = []
+    for total in (starts + steps, starts + 2 * steps):
+        module, run = run_args(algorithm, args, runs_dir, total, starts)
+        with FlopCounterMode(display=False) as flops:
+            module.main(run)
+        counts.append(flops.get_total_flops())
+    return (counts[1] - counts[0]) / steps
+
+
 def train_table(args):
     rows = []
     with tempfile.TemporaryDirectory() as runs_dir:
         for algorithm in args.algorithms:
-            sps = [training_sps(algorithm, args, runs_dir, n) for n in args.num_envs]
+            sps = [training_sps(algorithm, args, runs_dir, num_envs=n) for n in args.num_envs]
+            bench_sps = training_sps(algorithm, args, runs_dir, **BENCHMARK_SCHEDULE)
+            flops = flops_per_update_step(algorithm, args, runs_dir)
             ratios = [f"{s / sps[0]:.2f}x" for s in sps[1:]]
-            rows.append([f"`{algorithm}.py`", *(f"{s:.1f}" for s in sps), *ratios, f"{1e3 / sps[0]:.1f}"])
+            rows.append([f"`{algorithm}.py`", *(f"{s:.1f}" for s in sps), *ratios, f"{bench_sps:.1f}",
+                         f"{bench_sps / sps[0]:.2f}x", f"{1e3 / sps[0]:.1f}", f"{flops / 1e9:.2f}",
+                         f"{flops * sps[0] / 1e9:.0f}"])
             print(f"  {algorithm} done", flush=True)
     n = args.num_envs
     header = ["script", *(f"steps/s, {k} env{'s' * (k > 1)}" for k in n), *(f"{k} vs {n[0]}" for k in n[1:]),
-              f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)"]
+              "steps/s, benchmark schedule", f"benchmark vs {n[0]} env{'s' * (n[0] > 1)}",
+              f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)", "GFLOP per update step",
+              "GFLOP/s over the whole step"]
     return (f"dual-arm-lift, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
-            f"training), then {args.train_steps} steps timed after the first 100 updates; batch 256, evaluation off, "
-            f"{args.torch_threads} torch thread(s), one update per environment step at every --num-envs.\n\n"
+            f"training), then {args.train_steps} steps timed after the first 100; evaluation off, {args.torch_threads} "
+            "torch thread(s). The env columns: one update per environment step at every --num-envs, batch 256. "
+            "The benchmark schedule: one environment, robosuite's SAC benchmark's 2 updates after every 5th step, "
+            "batch 128 (`--train-frequency 5 --gradient-steps 2 --batch-size 128`). GFLOP per update step: the "
+            "arithmetic of one step with one update, batch 256, counted with torch's FlopCounterMode in the script's "
+            "own code (the latent model's update included); over the first column's time per step, env step included, "
+            "it gives the rate the step computes at.\n\n"
             + markdown(header, rows))
 
 

@@ -3,12 +3,29 @@
     python plot.py runs                                   # eval/episodic_return, mean +- std over seeds
     python plot.py runs --key charts/episodic_return --smooth 10
     python plot.py runs --key eval/success_rate --spread minmax --out figures/success
+    python plot.py runs --export-csv "results/{task}/{algo}_seed{seed}.csv"    # each run's evaluation curve
+    python plot.py results/robosuite-benchmark --per-seed --at-steps 50000 100000 --window 12500 \
+        --reference ../shared/reference/robosuite-benchmark-sac-TwoArmPegInHole-PandaPanda-OSC_POSE.csv
 
 Every run directory `{env}__{exp_name}__{seed}__{time}` (as the algorithm scripts name them) is
 one seed of the line (task = env, algorithm = exp_name). Directories that hold a file
 `INCOMPLETE` (crashed, interrupted or still running) are skipped unless
 `--include-incomplete`; directories whose names do not parse are skipped and listed (those
 without any event file, such as benchmark.py's `logs/`, silently).
+
+CSV curves. `--export-csv TEMPLATE` writes each run's evaluation curve (`eval/episodic_return`,
+`eval/success_rate`) to `TEMPLATE.format(task=..., algo=..., seed=...)` with columns
+`step,episodic_return,success_rate` (success_rate empty where the run did not log it). A
+RUNS_DIR holding such files, `{algo}_seed{k}.csv` (in it or one folder down; the task is the
+name of their folder), is read instead of event files: the figures and tables can be redrawn
+from the CSVs alone (`--key` eval/episodic_return or eval/success_rate).
+
+A reference curve (`--reference CSV`, columns `--reference-columns` step, seed, value; defaults
+those of shared/reference/'s robosuite benchmark file) is drawn in every panel (or the one
+`--reference-task` names): its mean over its seeds and the band from their min to max.
+`--per-seed` also draws every seed's own line. `--at-steps T ...` writes `{out}_at_steps.md`:
+per curve (and the reference) each seed's mean over the window (T - `--window`, T] and the mean
+over seeds (with the seeds' range), at each T.
 
 Aligning seeds (`--align`). A mean over seeds needs the seeds' values at the same steps:
 - `common`: only the steps that every seed of the (task, algorithm) logged. Right for keys
@@ -71,6 +88,24 @@ class Args:
     """output path without suffix: writes .png, .pdf, _summary.md, _summary.csv (None: RUNS_DIR/rewards)"""
     include_incomplete: bool = False
     """also use run directories marked INCOMPLETE (crashed, interrupted or still running)"""
+    export_csv: str | None = None
+    """write each run's evaluation curve to this path template, e.g. "results/{task}/{algo}_seed{seed}.csv" (no figure then)"""
+    reference: str | None = None
+    """a reference curve's CSV, drawn in the panels: mean over its seeds and their min-max band"""
+    reference_columns: tuple[str, str, str] = ("env_steps", "seed", "eval_return_mean_5ep")
+    """the reference CSV's step, seed and value columns"""
+    reference_label: str = "robosuite benchmark (rlkit SAC)"
+    """the reference's name in the legend and the tables"""
+    reference_task: str | None = None
+    """draw the reference only in this task's panel (None: every panel)"""
+    per_seed: bool = False
+    """also draw each seed's own curve (thin lines)"""
+    at_steps: tuple[int, ...] = ()
+    """steps for the table `{out}_at_steps.md`: each seed's mean over (T - --window, T], and the mean over seeds"""
+    window: int = 0
+    """the window of --at-steps, in environment steps (0: the value logged at T itself)"""
+    max_step: int | None = None
+    """draw steps up to this one only, the reference's included (None: all)"""
 
 
 @dataclass
@@ -162,6 +197,103 @@ def load_runs(runs_dir, key, include_incomplete=False):
         keys, steps, values = read_scalars(path, key)
         runs.append(Run(*parsed, path=path, keys=keys, steps=steps, values=values))
     return runs, skipped
+
+
+EXPORT_COLUMNS = {"episodic_return": "eval/episodic_return", "success_rate": "eval/success_rate"}
+
+
+def parse_csv_name(name):
+    """(algo, seed) of `{algo}_seed{k}.csv`, or None."""
+    stem, dot, suffix = name.rpartition(".")
+    algo, sep, seed = stem.rpartition("_seed")
+    return (algo, int(seed)) if dot and suffix == "csv" and sep and algo and seed.isdigit() else None
+
+
+def load_csv_runs(runs_dir, key):
+    """Runs from `{algo}_seed{k}.csv` files in `runs_dir` or its subfolders (task: their folder's name)."""
+    columns = {tag: column for column, tag in EXPORT_COLUMNS.items()}
+    runs = []
+    for folder, _, names in sorted(os.walk(runs_dir)):
+        for name in sorted(names):
+            parsed = parse_csv_name(name)
+            if parsed is None:
+                continue
+            path = os.path.join(folder, name)
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            keys = sorted(tag for column, tag in EXPORT_COLUMNS.items() if rows and any(r.get(column) for r in rows))
+            steps = values = None
+            if key in keys:
+                points = [(int(r["step"]), float(r[columns[key]])) for r in rows if r[columns[key]] != ""]
+                steps = np.array([p[0] for p in points], dtype=np.int64)
+                values = np.array([p[1] for p in points], dtype=np.float64)
+            runs.append(Run(os.path.basename(os.path.abspath(folder)), *parsed, path=path, keys=keys, steps=steps, values=values))
+    return runs
+
+
+def export_csv(runs, template):
+    """Write each run's evaluation curve to `template` filled with its task, algo and seed; returns the paths."""
+    paths = []
+    for run in runs:
+        _, steps, returns = read_scalars(run.path, "eval/episodic_return")
+        if steps is None:
+            continue
+        _, success_steps, successes = read_scalars(run.path, "eval/success_rate")
+        success = dict(zip(success_steps.tolist(), successes.tolist())) if success_steps is not None else {}
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow(["step", *EXPORT_COLUMNS])
+        for step, value in zip(steps.tolist(), returns.tolist()):
+            writer.writerow([step, f"{value:.6g}", "" if step not in success else f"{success[step]:.6g}"])
+        path = template.format(task=run.task, algo=run.algo, seed=run.seed)
+        atomic_write(path, lambda f, text=buffer.getvalue(): f.write(text.encode()))
+        paths.append(path)
+    return paths
+
+
+def load_reference(path, columns):
+    """{seed: (steps, values)} of a reference CSV with the given step, seed and value columns."""
+    step_column, seed_column, value_column = columns
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in columns if c not in (reader.fieldnames or [])]
+        if missing:
+            raise SystemExit(f"plot.py: --reference {path!r} has no column(s) {missing}; its columns: {reader.fieldnames}")
+        series = {}
+        for row in reader:
+            series.setdefault(row[seed_column], []).append((int(float(row[step_column])), float(row[value_column])))
+    return {seed: (np.array([p[0] for p in sorted(points)]), np.array([p[1] for p in sorted(points)]))
+            for seed, points in series.items()}
+
+
+def window_mean(steps, values, at, window):
+    """Mean of the values logged in (at - window, at] (window 0: the value at `at`); None if there are none."""
+    inside = (steps <= at) & (steps > at - window) if window > 0 else steps == at
+    return float(values[inside].mean()) if inside.any() else None
+
+
+def at_steps_table(curves, runs, reference, at_steps, window, label):
+    """Markdown: per line and step T, each seed's window mean and the mean over seeds with its range."""
+    lines_of = {}
+    for run in runs:
+        if run.steps is not None and (run.task, run.algo) in curves:
+            lines_of.setdefault(f"{run.task} / {run.algo}", {})[run.seed] = (run.steps, run.values)
+    if reference is not None:
+        lines_of[label] = reference
+    what = f"mean over ({'T - ' + str(window) if window else 'T'}, T]" if window else "the value logged at T"
+    header = ["curve", "seed", *(str(t) for t in at_steps)]
+    out = [f"Each seed: {what}; then the mean over seeds (min to max).", "",
+           "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, seeds in lines_of.items():
+        table = {seed: [window_mean(st, v, t, window) for t in at_steps] for seed, (st, v) in sorted(seeds.items())}
+        for seed, row in table.items():
+            out.append(f"| {name} | {seed} | " + " | ".join("-" if x is None else f"{x:.1f}" for x in row) + " |")
+        cells = []
+        for i in range(len(at_steps)):
+            got = [row[i] for row in table.values() if row[i] is not None]
+            cells.append(f"{np.mean(got):.1f} ({min(got):.1f}-{max(got):.1f})" if got else "-")
+        out.append(f"| {name} | mean of {len(table)} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
 
 
 def smooth_values(values, n):
@@ -271,8 +403,10 @@ def atomic_write(path, write):
         raise
 
 
-def plot(curves, key, out, spread="std"):
+def plot(curves, key, out, spread="std", reference=None, reference_label="reference", reference_task=None, per_seed=False,
+         max_step=None):
     """Draw one panel per task (side by side), one line per algorithm; write `{out}.png` and `{out}.pdf`.
+    `reference`: {seed: (steps, values)}, drawn as its mean over seeds with a min-max band.
 
     Returns the figure (still open, for inspection; close it with plt.close).
     """
@@ -285,6 +419,9 @@ def plot(curves, key, out, spread="std"):
             curve = curves.get((task, algo))
             if curve is None:
                 continue
+            if max_step is not None:
+                keep = curve.steps <= max_step
+                curve = Curve(curve.task, curve.algo, curve.seeds, curve.steps[keep], curve.values[:, keep], curve.align)
             mean = curve.mean
             if spread == "std":
                 low, high = mean - curve.std, mean + curve.std
@@ -293,7 +430,18 @@ def plot(curves, key, out, spread="std"):
             n = len(curve.seeds)
             ax.plot(curve.steps, mean, color=colors[algo], label=f"{algo} ({n} seed{'s' if n > 1 else ''})")
             ax.fill_between(curve.steps, low, high, color=colors[algo], alpha=0.2, linewidth=0)
-        ax.set_title(task)
+            if per_seed:
+                for row in curve.values:
+                    ax.plot(curve.steps, row, color=colors[algo], linewidth=0.6, alpha=0.6)
+        if reference is not None and reference_task in (None, task):
+            aligned = align_seeds([(st[st <= max_step], v[st <= max_step]) if max_step else (st, v)
+                                   for st, v in reference.values()])
+            if aligned is not None:
+                steps, values, _ = aligned
+                ax.plot(steps, values.mean(axis=0), color="0.3", linestyle="--",
+                        label=f"{reference_label} ({len(reference)} seeds, min-max)")
+                ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color="0.5", alpha=0.2, linewidth=0)
+        ax.set_title(task, fontsize="medium")
         ax.set_xlabel("environment steps")
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 250k, 1M: full step counts collide
         ax.xaxis.set_major_locator(MaxNLocator(5))
@@ -311,7 +459,17 @@ def plot(curves, key, out, spread="std"):
 def main(args):
     if args.smooth < 1 or args.grid_points < 1:
         raise SystemExit("plot.py: --smooth and --grid-points must be at least 1")
-    runs, skipped = load_runs(args.runs_dir, args.key, args.include_incomplete)
+    if args.export_csv is not None:
+        runs, skipped = load_runs(args.runs_dir, args.key, args.include_incomplete)
+        for message in skipped:
+            print(f"skipped {message}")
+        paths = export_csv(runs, args.export_csv)
+        if not paths:
+            raise SystemExit(f"plot.py: no run in {args.runs_dir!r} logged eval/episodic_return")
+        print("wrote " + ", ".join(paths))
+        return paths
+    csv_runs = load_csv_runs(args.runs_dir, args.key) if os.path.isdir(args.runs_dir) else []
+    runs, skipped = (csv_runs, []) if csv_runs else load_runs(args.runs_dir, args.key, args.include_incomplete)
     for message in skipped:
         print(f"skipped {message}")
     if not runs:
@@ -329,7 +487,13 @@ def main(args):
         raise SystemExit(f"plot.py: nothing to plot for {args.key!r}")
 
     out = args.out or os.path.join(args.runs_dir, "rewards")
-    plt.close(plot(curves, args.key, out, args.spread))
+    reference = load_reference(args.reference, args.reference_columns) if args.reference else None
+    plt.close(plot(curves, args.key, out, args.spread, reference, args.reference_label, args.reference_task, args.per_seed,
+                   args.max_step))
+    if args.at_steps:
+        table = at_steps_table(curves, runs, reference, args.at_steps, args.window, args.reference_label)
+        atomic_write(f"{out}_at_steps.md", lambda f: f.write(table.encode()))
+        print(table)
     rows = summary_table(curves)
     markdown = format_markdown(rows, args.key)
     atomic_write(f"{out}_summary.md", lambda f: f.write(markdown.encode()))

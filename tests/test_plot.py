@@ -209,3 +209,56 @@ def test_smoothed_irregular_train_returns_end_to_end(grid_dir, tmp_path):
     assert row["align"] == "interp" and row["seeds"] == 3
     assert row["final_step"] == 20_007  # the last step all three seeds cover (seed 1 stops there)
     assert os.path.getsize(tmp_path / "train.png") > 0
+
+
+def test_export_csv_writes_each_runs_curve_and_the_csvs_redraw_the_same_summary(grid_dir, tmp_path):
+    write_run(grid_dir, "dual-arm-lift__sac_single__9__1700000000",  # a run with success rates, one missing
+              {"eval/episodic_return": [(0, 1.5), (10, 2.5)], "eval/success_rate": [(10, 0.2)]}, incomplete=True)
+    template = str(tmp_path / "results" / "{task}" / "{algo}_seed{seed}.csv")
+    paths = plot.main(plot.Args(grid_dir, export_csv=template, include_incomplete=True))
+    assert len(paths) == 4 * 3 + 1
+    rows = list(csv.DictReader(open(tmp_path / "results" / "four-arm-lift" / "sac_single_seed2.csv")))
+    assert [r["step"] for r in rows] == [str(s) for s in STEPS]
+    assert [float(r["episodic_return"]) for r in rows] == [known_value("four-arm-lift", "sac_single", i, 2) for i in range(3)]
+    assert {r["success_rate"] for r in rows} == {""}  # not logged
+    assert read(tmp_path / "results" / "dual-arm-lift" / "sac_single_seed9.csv") == (
+        "step,episodic_return,success_rate\n0,1.5,\n10,2.5,0.2\n")
+    os.remove(tmp_path / "results" / "dual-arm-lift" / "sac_single_seed9.csv")
+    from_csv = plot.main(plot.Args(str(tmp_path / "results"), out=str(tmp_path / "from_csv")))
+    from_events = plot.main(plot.Args(grid_dir, out=str(tmp_path / "from_events")))
+    assert from_csv == from_events
+
+
+def test_reference_overlay_and_per_seed_lines(grid_dir, tmp_path):
+    reference = tmp_path / "reference.csv"
+    reference.write_text("env_steps,seed,eval_return_mean_5ep\n0,a,10\n10000,a,20\n0,b,30\n10000,b,60\n20000,b,70\n")
+    runs, _ = plot.load_runs(grid_dir, "eval/episodic_return")
+    curves, _ = plot.aggregate([r for r in runs if r.task == "dual-arm-lift"])
+    fig = plot.plot(curves, "eval/episodic_return", str(tmp_path / "fig"), reference=plot.load_reference(
+        reference, ("env_steps", "seed", "eval_return_mean_5ep")), reference_label="ref", per_seed=True)
+    try:
+        ax = fig.axes[0]
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert labels == ["clas_sac (3 seeds)", "sac_single (3 seeds)", "ref (2 seeds, min-max)"]
+        lines = ax.get_lines()
+        assert len(lines) == 2 * (1 + 3) + 1  # per algorithm its mean and 3 seeds, then the reference
+        np.testing.assert_allclose(lines[1].get_ydata(), curves["dual-arm-lift", "clas_sac"].values[0])  # seed 1
+        # the reference's seeds share steps 0 and 10000: mean 20, 40; band min-max 10-30, 20-60
+        np.testing.assert_allclose(lines[-1].get_xdata(), [0, 10_000])
+        np.testing.assert_allclose(lines[-1].get_ydata(), [20.0, 40.0])
+        band = ax.collections[-1].get_paths()[0].vertices
+        assert band[:, 1].min() == pytest.approx(10.0) and band[:, 1].max() == pytest.approx(60.0)
+    finally:
+        plt.close(fig)
+
+
+def test_at_steps_table_is_each_seeds_window_mean_and_the_mean_over_seeds(tmp_path):
+    for seed, values in ((1, [1.0, 2.0, 3.0, 4.0]), (2, [5.0, 6.0, 7.0, 9.0])):
+        write_run(str(tmp_path), f"peg__sac_single__{seed}__1700000000",
+                  {"eval/episodic_return": list(zip((5, 10, 15, 20), values))})
+    plot.main(plot.Args(str(tmp_path), at_steps=(10, 20), window=10))
+    table = read(tmp_path / "rewards_at_steps.md")
+    # window (T - 10, T]: at 10 the values at 5 and 10; at 20 those at 15 and 20
+    assert "| peg / sac_single | 1 | 1.5 | 3.5 |" in table
+    assert "| peg / sac_single | 2 | 5.5 | 8.0 |" in table
+    assert "| peg / sac_single | mean of 2 | 3.5 (1.5-5.5) | 5.8 (3.5-8.0) |" in table

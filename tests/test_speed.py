@@ -11,6 +11,7 @@ that update, reading nothing back from the device in it.
 """
 
 import copy
+import tempfile
 import importlib
 import types
 
@@ -228,12 +229,30 @@ def test_clas_latent_layout_keeps_its_index_tensors_on_the_device(observability)
     assert all(index.device.type == "meta" for index in indices)
 
 
-def test_train_table_times_each_script_at_one_and_two_envs():
+def test_train_table_times_each_script_at_one_and_two_envs_and_the_benchmark_schedule():
     args = bench.defaults(bench.Args(tables=("train",), algorithms=("sac_single",), num_envs=(1, 2), train_steps=100, learning_starts=100))
     table = bench.train_table(args)
     header, _, row = table.splitlines()[-3:]
-    assert header.startswith("| script | steps/s, 1 env | steps/s, 2 envs | 2 vs 1 |")
+    assert header.startswith("| script | steps/s, 1 env | steps/s, 2 envs | 2 vs 1 | steps/s, benchmark schedule | benchmark vs 1 env |")
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[0] == "`sac_single.py`"
-    assert float(cells[1]) > 0 and float(cells[2]) > 0
+    assert float(cells[1]) > 0 and float(cells[2]) > 0 and float(cells[4]) > 0
     assert cells[3].endswith("x") and abs(float(cells[3][:-1]) - float(cells[2]) / float(cells[1])) < 0.02  # from unrounded rates
+    assert cells[5].endswith("x") and abs(float(cells[5][:-1]) - float(cells[4]) / float(cells[1])) < 0.02
+    # sac_single at dual-arm-lift's sizes, batch 256: 0.66 GFLOP per update step (counted in issue #11)
+    assert 0.5 < float(cells[7]) < 0.8
+
+
+def test_flop_count_of_an_update_step_grows_with_the_batch():
+    args = bench.defaults(bench.Args())
+    with tempfile.TemporaryDirectory() as runs_dir:
+        one = bench.flops_per_update_step("sac_single", args, runs_dir, starts=100, steps=20)
+    # sac_single.py's update at batch 256 (obs 49, action 14, 256x256): critic step (forward both critics on the batch
+    # and on next states, backward), actor step (forward + backward through both critics): counted, not modelled
+    hidden, obs, act, batch = 256, 49, 14, 256
+    mlp = lambda n_in, n_out: 2 * (n_in * hidden + hidden * hidden + hidden * n_out)  # noqa: E731  FLOP per sample, forward
+    critic, actor = mlp(obs + act, 1), mlp(obs, 2 * act)
+    # forward: actor twice (next state, actor step), target critics twice, critics 2 + 2; backward ~2x forward
+    # of what is trained: critics (critic step), actor and the critics' input gradient (actor step)
+    lower = batch * (2 * actor + 6 * critic)
+    assert lower < one < 4 * lower
