@@ -223,7 +223,7 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
 
 
 def episode_seed(seed, stream, episode):
-    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 2 shared noise, episode index)."""
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 2 shared noise / 3 diagnostics, index)."""
     return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
 
 
@@ -498,6 +498,58 @@ class ReplayBuffer:
         self.pos, self.full = state["pos"], state["full"]
 
 
+def buffer_rows(rb, n, newest):
+    """Indices of the buffer's `n` newest (or oldest) rows, oldest first."""
+    n = min(n, rb.size)
+    start = (rb.pos - n) % rb.buffer_size if newest else (rb.pos if rb.full else 0)
+    return (torch.arange(n, device=rb.device) + start) % rb.buffer_size
+
+
+def latent_diagnostics(policy, model, rb, seed, n_obs=64, n_samples=16, n_rows=1024, eps=1e-3):
+    """What the latent space does to exploration and control (TensorBoard `diagnostics/*`), from fixed
+    buffer rows and a random stream of its own seeded by `seed`: training draws the same numbers with or
+    without it, and a resumed run logs the same diagnostics.
+    - entropy_policy{k}: each latent policy's entropy, -E[log pi_k(v_k | o_k)] (one sample per observation)
+    - action_spread: std of the decoded action u over latent samples at one observation, mean over action
+      entries and the newest n_obs observations: the width of exploration in action space
+    - decoder_gain_policy, decoder_gain_posterior: ||du/dv_j|| (finite differences), mean over latent entries j
+      and samples, at policy samples and at the encoder's posterior means of buffer transitions
+    - saturated_fraction: share of the newest n_rows executed action entries with |u| > 0.95
+    - reconstruction_mse_recent, reconstruction_mse_old: the decoders' error (posterior mean decoded) on the
+      newest and the oldest n_rows transitions (the oldest: the warm-up's, until the buffer wraps)"""
+    out, generator = {}, torch.Generator(device=rb.device).manual_seed(seed)
+    with torch.no_grad():
+        obs = rb.observations[buffer_rows(rb, n_obs, newest=True)].repeat_interleave(n_samples, 0)
+        samples = []
+        for k, (actor, index) in enumerate(zip(policy.actors, policy.latent.policy_obs)):
+            mean, log_std = actor(obs[:, index])
+            v_k = torch.tanh(mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=mean.device))
+            out[f"entropy_policy{k}"] = -tanh_gaussian_log_prob(v_k, mean, log_std).mean().item()
+            samples.append(v_k)
+        v = torch.cat(samples, 1)
+        u = model.decode_mean(obs, v)
+        out["action_spread"] = u.view(-1, n_samples, u.shape[1]).std(1).mean().item()
+
+        def gain(obs, v):  # mean over j of ||u(v + eps e_j) - u(v)|| / eps
+            dim = v.shape[1]
+            shifted = v.unsqueeze(1) + eps * torch.eye(dim, device=v.device)  # (batch, dim, dim)
+            u0 = model.decode_mean(obs, v)
+            u1 = model.decode_mean(obs.repeat_interleave(dim, 0), shifted.reshape(-1, dim)).view(len(v), dim, -1)
+            return ((u1 - u0.unsqueeze(1)).norm(dim=2) / eps).mean().item()
+
+        out["decoder_gain_policy"] = gain(obs[:n_obs], v[:n_obs])
+        rows = buffer_rows(rb, n_rows, newest=True)
+        out["saturated_fraction"] = (rb.actions[rows].abs() > 0.95).float().mean().item()
+        for name, newest in (("recent", True), ("old", False)):
+            rows = buffer_rows(rb, n_rows, newest)
+            obs_b, actions = rb.observations[rows], rb.actions[rows]
+            posterior = torch.tanh(model.encoder(torch.cat([obs_b, actions], 1))[0])
+            out[f"reconstruction_mse_{name}"] = F.mse_loss(model.decode_mean(obs_b, posterior), actions).item()
+            if newest:
+                out["decoder_gain_posterior"] = gain(obs_b[:n_obs], posterior[:n_obs])
+    return out
+
+
 def act(policy, model, obs, mask_shared_latent=False, shared_noise=None, deterministic=False):
     """Latent actions of all agents and their decoded joint action u, for a batch of observations.
     With `mask_shared_latent`, v_c is replaced by zeros before decoding (the paper's ablation)."""
@@ -565,9 +617,9 @@ def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False
 
 def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
-    if args.env not in envs.TASK_IDS:  # CLAS needs the agents' layout (o_i, o_c, u_i) of a project task
+    if args.env not in envs.MULTI_AGENT_IDS:  # CLAS needs the agents' layout (o_i, o_c, u_i) of a project task
         raise ValueError(
-            f"--env {args.env!r} has no multi-agent layout: CLAS needs one of the project's tasks {', '.join(envs.TASK_IDS)}"
+            f"--env {args.env!r} has no multi-agent layout: CLAS needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
     if args.total_timesteps <= 0:
         raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
@@ -828,6 +880,8 @@ def main(args: Args) -> str:
                 writer.add_scalar("losses/reconstruction", -reconstruction.mean().item(), step)  # negative log-likelihood
                 writer.add_scalar("losses/reconstruction_mse", F.mse_loss(decoded, data.actions).item(), step)
                 writer.add_scalar("losses/kl", kl.mean().item(), step)
+                for name, value in latent_diagnostics(policy, model, rb, episode_seed(args.seed, 3, step)).items():
+                    writer.add_scalar(f"diagnostics/{name}", value, step)
 
             # SAC in latent space, after the warm-up. `rb.size` above: after a resume without the buffer, refill first.
             if step <= args.warmup_steps:

@@ -631,6 +631,62 @@ class RobosuiteTask(gym.Env):
 
 
 # ---------------------------------------------------------------------------------------------
+# A cooperative toy task in pure numpy: the algorithms' cheapest learning check
+# ---------------------------------------------------------------------------------------------
+class CooperativeBar(gym.Env):
+    """N agents hold the ends of a bar (N = 2) or the corners of a frame, in the plane.
+
+    Agent i moves its point p_i by `speed` u_i per step (u_i in [-1, 1]^2, p_i kept in [-1, 1]^2).
+    The team's reward per step is minus the distance of the points' centre c from the goal g,
+    minus how far the points' mean distance from c is off `radius` (the bar's half-length):
+
+        r = -||c - g|| - |mean_i ||p_i - c|| - radius|
+
+    Moving the centre takes every agent (one point alone moves it by 1/N of its own motion) and
+    doing so without a penalty takes them in step: a random policy earns about -0.7 per step.
+    The episode terminates when both terms are below `tolerance` (a true terminal state: the
+    bootstrap stops there), and is truncated after `max_episode_steps`. Layout: o_i = p_i,
+    o_c = (g, c); u_i = agent i's two numbers. Resets draw every p_i and g uniformly from
+    [-0.5, 0.5]^2 from the env's own generator.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, n_agents: int = 2, speed: float = 0.1, radius: float = 0.25, tolerance: float = 0.05):
+        if n_agents < 2:
+            raise ValueError(f"n_agents must be at least 2 (a cooperative task), got {n_agents}")
+        self.n_agents, self.speed, self.radius, self.tolerance = n_agents, speed, radius, tolerance
+        agents = tuple(Agent(f"point{i}", slice(2 * i, 2 * i + 2), slice(2 * i, 2 * i + 2)) for i in range(n_agents))
+        self.layout = Layout(agents, slice(2 * n_agents, 2 * n_agents + 4))
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2 * n_agents + 4,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2 * n_agents,), np.float32)
+
+    def _terms(self):
+        centre = self.points.mean(0)
+        goal_distance = float(np.linalg.norm(centre - self.goal))
+        shape_error = float(abs(np.linalg.norm(self.points - centre, axis=1).mean() - self.radius))
+        success = goal_distance < self.tolerance and shape_error < self.tolerance
+        return centre, {"goal_distance": goal_distance, "shape_error": shape_error, "success": success}
+
+    def _observe(self, centre):
+        return np.concatenate([self.points.ravel(), self.goal, centre]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.points = self.np_random.uniform(-0.5, 0.5, (self.n_agents, 2))
+        self.goal = self.np_random.uniform(-0.5, 0.5, 2)
+        centre, info = self._terms()
+        return self._observe(centre), info
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n_agents, 2), -1.0, 1.0)
+        self.points = np.clip(self.points + self.speed * action, -1.0, 1.0)
+        centre, info = self._terms()
+        reward = -info["goal_distance"] - info["shape_error"]
+        return self._observe(centre), reward, info["success"], False, info
+
+
+# ---------------------------------------------------------------------------------------------
 # robosuite's own tasks, robots and controllers (robosuite's SAC benchmark), for sac_single.py
 # ---------------------------------------------------------------------------------------------
 class StockRobosuite(gym.Env):
@@ -707,6 +763,11 @@ STOCK_IDS = {
     "robosuite-Lift-Panda-OSC_POSE": {"env_name": "Lift", "robots": ("Panda",)},
 }
 
+# The toy task: any script learns it in seconds (tests/test_learning.py); multi-agent, with a layout.
+TOY_IDS = ("cooperative-bar",)
+MULTI_AGENT_IDS = TASK_IDS + TOY_IDS  # the ids whose env has a `layout`, for the multi-agent scripts
+if "cooperative-bar" not in gym.registry:
+    gym.register(id="cooperative-bar", entry_point="envs:CooperativeBar", max_episode_steps=50)
 for _task in TASK_IDS:
     if _task not in gym.registry:
         gym.register(id=_task, entry_point="envs:RobosuiteTask", kwargs={"task": _task}, max_episode_steps=HORIZON)

@@ -415,9 +415,9 @@ def deterministic_policy(checkpoint, env, device="cpu"):
 
 def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
-    if args.env not in envs.TASK_IDS:  # FULL_DEC needs the agents' layout (o_i, o_c, u_i) of a project task
+    if args.env not in envs.MULTI_AGENT_IDS:  # FULL_DEC needs the agents' layout (o_i, o_c, u_i) of a project task
         raise ValueError(
-            f"--env {args.env!r} has no multi-agent layout: FULL_DEC needs one of the project's tasks {', '.join(envs.TASK_IDS)}"
+            f"--env {args.env!r} has no multi-agent layout: FULL_DEC needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
     if args.total_timesteps <= 0:
         raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")

@@ -196,7 +196,7 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
 
 
 def episode_seed(seed, stream, episode):
-    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval, episode index)."""
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 3 diagnostics, episode index)."""
     return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
 
 
@@ -367,6 +367,38 @@ class ReplayBuffer:
         self.pos, self.full = state["pos"], state["full"]
 
 
+def buffer_rows(rb, n, newest):
+    """Indices of the buffer's `n` newest (or oldest) rows, oldest first."""
+    n = min(n, rb.size)
+    start = (rb.pos - n) % rb.buffer_size if newest else (rb.pos if rb.full else 0)
+    return (torch.arange(n, device=rb.device) + start) % rb.buffer_size
+
+
+def policy_diagnostics(policy, rb, seed, n_obs=64, n_samples=16, n_rows=1024):
+    """The agents' exploration in action space (TensorBoard `diagnostics/*`, keys as clas_sac.py's), from
+    fixed buffer rows and a random stream of its own seeded by `seed`: training draws the same numbers with
+    or without it, and a resumed run logs the same diagnostics. Actions are measured in tanh's (-1, 1).
+    - entropy_policy{i}: agent i's policy entropy, -E[log pi_i(u_i | o_i, o_c)] (one sample per observation)
+    - action_spread: std of the joint action over samples at one observation, mean over action entries and
+      the newest n_obs observations: the width of exploration
+    - saturated_fraction: share of the newest n_rows executed action entries with |u| > 0.95"""
+    out, generator, spread, executed = {}, torch.Generator(device=rb.device).manual_seed(seed), [], []
+    with torch.no_grad():
+        obs = rb.observations[buffer_rows(rb, n_obs, newest=True)].repeat_interleave(n_samples, 0)
+        rows = buffer_rows(rb, n_rows, newest=True)
+        for i, (actor, agent) in enumerate(zip(policy.actors, policy.layout.agents)):
+            mean, log_std = actor(local_obs(obs, policy.layout, agent))
+            x = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=mean.device)
+            y = torch.tanh(x)
+            log_prob = torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(1 - y.pow(2) + 1e-6)
+            out[f"entropy_policy{i}"] = -log_prob.sum(1).mean().item()
+            spread.append(y.view(-1, n_samples, y.shape[1]).std(1))
+            executed.append((rb.actions[rows][:, agent.act] - actor.action_bias) / actor.action_scale)
+        out["action_spread"] = torch.cat(spread, 1).mean().item()
+        out["saturated_fraction"] = (torch.cat(executed, 1).abs() > 0.95).float().mean().item()
+    return out
+
+
 def evaluate(actor, env, num_episodes, seed, device, video_name=None):
     """Mean return of the mean action over `num_episodes` seeded episodes, and the success rate
     (mean of info["success"] at each episode's last step; None if the env does not report it).
@@ -407,9 +439,9 @@ def deterministic_policy(checkpoint, env, device="cpu"):
 
 def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
-    if args.env not in envs.TASK_IDS:  # SHARED_Q needs the agents' layout (o_i, o_c, u_i) of a project task
+    if args.env not in envs.MULTI_AGENT_IDS:  # SHARED_Q needs the agents' layout (o_i, o_c, u_i) of a project task
         raise ValueError(
-            f"--env {args.env!r} has no multi-agent layout: SHARED_Q needs one of the project's tasks {', '.join(envs.TASK_IDS)}"
+            f"--env {args.env!r} has no multi-agent layout: SHARED_Q needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
     if args.total_timesteps <= 0:
         raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
@@ -712,6 +744,8 @@ def main(args: Args) -> str:
                 writer.add_scalar("losses/alpha", alpha.mean().item(), step)  # mean over the agents
                 for i, agent_alpha in enumerate(alpha.tolist()):
                     writer.add_scalar(f"losses/alpha_agent{i}", agent_alpha, step)
+                for name, value in policy_diagnostics(policy, rb, episode_seed(args.seed, 3, step)).items():
+                    writer.add_scalar(f"diagnostics/{name}", value, step)
                 if update_step % args.policy_frequency == 0:  # the actor was updated at this very step
                     writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
                     if args.autotune:

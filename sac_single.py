@@ -206,7 +206,7 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
 
 
 def episode_seed(seed, stream, episode):
-    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval, episode index)."""
+    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 3 diagnostics, episode index)."""
     return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
 
 
@@ -329,6 +329,35 @@ class ReplayBuffer:
         for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
             getattr(self, name)[:n] = state[name].to(self.device)
         self.pos, self.full = state["pos"], state["full"]
+
+
+def buffer_rows(rb, n, newest):
+    """Indices of the buffer's `n` newest (or oldest) rows, oldest first."""
+    n = min(n, rb.size)
+    start = (rb.pos - n) % rb.buffer_size if newest else (rb.pos if rb.full else 0)
+    return (torch.arange(n, device=rb.device) + start) % rb.buffer_size
+
+
+def policy_diagnostics(actor, rb, seed, n_obs=64, n_samples=16, n_rows=1024):
+    """The policy's exploration in action space (TensorBoard `diagnostics/*`, keys as clas_sac.py's), from
+    fixed buffer rows and a random stream of its own seeded by `seed`: training draws the same numbers with
+    or without it, and a resumed run logs the same diagnostics. Actions are measured in tanh's (-1, 1).
+    - entropy_policy0: the policy's entropy, -E[log pi(a | o)] (one sample per observation)
+    - action_spread: std of the action over samples at one observation, mean over action entries and the
+      newest n_obs observations: the width of exploration
+    - saturated_fraction: share of the newest n_rows executed action entries with |u| > 0.95"""
+    generator = torch.Generator(device=rb.device).manual_seed(seed)
+    with torch.no_grad():
+        obs = rb.observations[buffer_rows(rb, n_obs, newest=True)].repeat_interleave(n_samples, 0)
+        mean, log_std = actor(obs)
+        x = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=mean.device)
+        y = torch.tanh(x)
+        log_prob = torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(1 - y.pow(2) + 1e-6)
+        rows = buffer_rows(rb, n_rows, newest=True)
+        executed = (rb.actions[rows] - actor.action_bias) / actor.action_scale
+        return {"entropy_policy0": -log_prob.sum(1).mean().item(),
+                "action_spread": y.view(-1, n_samples, y.shape[1]).std(1).mean().item(),
+                "saturated_fraction": (executed.abs() > 0.95).float().mean().item()}
 
 
 def evaluate(actor, env, num_episodes, seed, device, video_name=None):
@@ -667,6 +696,8 @@ def main(args: Args) -> str:
                 writer.add_scalar("losses/qf2_loss", qf2_loss.item(), step)
                 writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, step)  # mean of the two, as CleanRL
                 writer.add_scalar("losses/alpha", float(alpha), step)
+                for name, value in policy_diagnostics(actor, rb, episode_seed(args.seed, 3, step)).items():
+                    writer.add_scalar(f"diagnostics/{name}", value, step)
                 if update_step % args.policy_frequency == 0:  # the actor was updated at this very step
                     writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
                     if args.autotune:

@@ -328,3 +328,34 @@ def test_stock_robosuite_bad_input_names_the_valid_values():
         gym.make("robosuite-stock", env_name="TwoArmPegInHole", robots=("Panda", "Panda"), controller="OSC")
     with pytest.raises(ValueError, match="unknown robosuite env_name 'PegInHoles'.*TwoArmPegInHole"):
         gym.make("robosuite-stock", env_name="PegInHoles", robots=("Panda",))
+
+
+def test_cooperative_bar_reward_termination_and_layout():
+    env = gym.make("cooperative-bar")
+    check_env(env.unwrapped, skip_render_check=True)
+    bar = env.unwrapped
+    assert [(a.obs, a.act) for a in bar.layout.agents] == [(slice(0, 2), slice(0, 2)), (slice(2, 4), slice(2, 4))]
+    assert bar.layout.shared_obs == slice(4, 8)
+    env.reset(seed=0)
+    bar.points, bar.goal = np.array([[0.0, 0.0], [0.4, 0.0]]), np.array([0.2, 0.3])
+    # agent 0 moves +x by 0.1: points (0.1, 0), (0.4, 0); centre (0.25, 0); half-length 0.15
+    obs, reward, terminated, truncated, info = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(obs, [0.1, 0.0, 0.4, 0.0, 0.2, 0.3, 0.25, 0.0], atol=1e-6)
+    assert reward == pytest.approx(-np.hypot(0.05, 0.3) - abs(0.15 - 0.25))
+    assert not terminated and not truncated
+    # one step from the goal, both agents moving in step: a terminal state, the episode ends
+    bar.points, bar.goal = np.array([[-0.25, 0.0], [0.25, 0.0]]), np.array([0.0, 0.09])
+    obs, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0, 0.0, 1.0]))
+    assert terminated and info["success"] and reward == pytest.approx(-0.01)
+    # one agent alone moves the centre by half its motion and breaks the shape
+    bar.points = np.array([[-0.25, 0.0], [0.25, 0.0]])
+    _, _, _, _, info = env.step(np.array([0.0, 1.0, 0.0, 0.0]))
+    assert info["goal_distance"] == pytest.approx(0.09 - 0.05) and info["shape_error"] > 0.0
+    # the time limit truncates
+    env.reset(seed=1)
+    for t in range(50):
+        *_, terminated, truncated, _ = env.step(np.zeros(4))
+    assert truncated and not terminated
+    with pytest.raises(ValueError, match="n_agents must be at least 2"):
+        gym.make("cooperative-bar", n_agents=1)
+    assert gym.make("cooperative-bar", n_agents=4).unwrapped.layout.n_agents == 4

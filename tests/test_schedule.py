@@ -65,7 +65,8 @@ def test_default_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, 
     with open(REFERENCE) as f:
         reference = json.load(f)[script]
     now = record_run(script, tmp_path)
-    assert now["scalars"].keys() == reference["scalars"].keys()
+    # every recorded key, and nothing else but the diagnostics logged since (which draw from their own stream)
+    assert {tag for tag in now["scalars"] if not tag.startswith("diagnostics/")} == set(reference["scalars"])
     for tag, events in reference["scalars"].items():
         assert [s for s, _ in now["scalars"][tag]] == [s for s, _ in events], tag
         assert [v for _, v in now["scalars"][tag]] == pytest.approx([v for _, v in events], rel=1e-6, abs=1e-9), tag
