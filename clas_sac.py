@@ -156,6 +156,10 @@ class Args:
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
     decoder_std: float | None = 0.1
     """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
+    latent_regularizer: Literal["prior", "entropy"] = "prior"
+    """what the temperature weighs in the latent policies' loss: "prior", log pi - log p(v | o), the KL to the latent model's prior (SPiRL; default, see the README), or "entropy", log pi (the paper: SAC's own entropy bonus)"""
+    target_kl: float = 0.5
+    """with --latent-regularizer prior: the temperature's target for E[log pi - log p], nats per latent dimension"""
     mask_shared_latent: bool = False
     """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
     save_latents: bool = False
@@ -429,6 +433,15 @@ class LatentActionModel(nn.Module):
         parts = [prior(obs[:, o]) for prior, o in zip(self.priors, self.latent.policy_obs)]
         return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
 
+    def prior_log_prob(self, obs, v):
+        """log p_k(v_k | o_k) of each policy's part of v, (batch, n_policies): differentiable in v, not in the
+        prior, which the ELBO alone trains (the latent policies' regularizer, --latent-regularizer prior)."""
+        with torch.no_grad():
+            parts = [prior(obs[:, o]) for prior, o in zip(self.priors, self.latent.policy_obs)]
+        starts = np.cumsum([0] + self.latent.policy_sizes)
+        return torch.stack([tanh_gaussian_log_prob(v[:, a:b], mean, log_std)
+                            for (mean, log_std), a, b in zip(parts, starts[:-1], starts[1:])], 1)
+
     def elbo_terms(self, obs, actions):
         """Per sample: reconstruction log-likelihood E_q[log p(u | o, v)] (one reparameterised sample),
         KL(q(v | o, u) || p(v | o)) in closed form, and the decoded mean action."""
@@ -633,7 +646,7 @@ def check_args(args):
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
     for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
-                 "num_envs", "model_hidden_dim", "latent_agent_dim", "latent_shared_dim", "decoder_std"):
+                 "num_envs", "model_hidden_dim", "latent_agent_dim", "latent_shared_dim", "decoder_std", "target_kl"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -767,6 +780,8 @@ def main(args: Args) -> str:
     # keep each policy's entropy near -dim(v_k)
     if args.autotune:
         target_entropy = -torch.tensor(latent.policy_sizes, dtype=torch.float32, device=device)
+        if args.latent_regularizer == "prior":  # the target of E[log pi_k - log p_k] is target_kl nats per latent entry
+            target_entropy = args.target_kl * target_entropy
         log_alpha = torch.zeros(len(latent.policy_sizes), requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
@@ -888,6 +903,8 @@ def main(args: Args) -> str:
                 continue
             with torch.no_grad():
                 next_latents, next_log_pis, _ = policy.get_action(data.next_observations)
+                if args.latent_regularizer == "prior":  # the soft value's bonus: -KL to the prior, not the entropy
+                    next_log_pis = next_log_pis - model.prior_log_prob(data.next_observations, next_latents)
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
@@ -913,6 +930,8 @@ def main(args: Args) -> str:
                 qf2.requires_grad_(False)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     latents, log_pis, _ = policy.get_action(data.observations)
+                    if args.latent_regularizer == "prior":  # SPiRL: stay near where the decoders were trained
+                        log_pis = log_pis - model.prior_log_prob(data.observations, latents)
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoders learn too
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)

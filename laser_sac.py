@@ -62,7 +62,7 @@ import random
 import time
 import warnings
 from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -164,6 +164,10 @@ class Args:
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
     decoder_std: float | None = 0.1
     """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
+    latent_regularizer: Literal["prior", "entropy"] = "prior"
+    """what the temperature weighs in the latent policies' loss: "prior", log pi - log p(v | o), the KL to the latent model's prior (SPiRL; default, see the README), or "entropy", log pi (the paper: SAC's own entropy bonus)"""
+    target_kl: float = 0.5
+    """with --latent-regularizer prior: the temperature's target for E[log pi - log p], nats per latent dimension"""
     dynamics_weight: float = 0.0
     """weight of LASER's latent dynamics term, the MSE of o' predicted from (o, v) (0: off, no dynamics model; Allshire et al. 2021 use it)"""
     save_latents: bool = False
@@ -375,6 +379,13 @@ class LatentActionModel(nn.Module):
         kl = gaussian_kl(mean_q, log_std_q, *self.prior(obs))
         return reconstruction, kl, torch.tanh(mean_u) * self.action_scale + self.action_bias, v
 
+    def prior_log_prob(self, obs, v):
+        """log p(v | o), (batch, 1): differentiable in v, not in the prior, which the ELBO alone trains (the
+        latent policy's regularizer, --latent-regularizer prior)."""
+        with torch.no_grad():
+            mean, log_std = self.prior(obs)
+        return tanh_gaussian_log_prob(v, mean, log_std).unsqueeze(1)
+
     def predict_next_obs(self, obs, v):
         """LASER's latent dynamics: the next observation predicted from o and the latent action v."""
         return obs + self.dynamics(torch.cat([obs, v], 1))
@@ -568,7 +579,7 @@ def check_args(args):
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
     for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
-                 "num_envs", "model_hidden_dim", "latent_dim", "decoder_std"):
+                 "num_envs", "model_hidden_dim", "latent_dim", "decoder_std", "target_kl"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -701,6 +712,8 @@ def main(args: Args) -> str:
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5): keep the latent policy's entropy near -dim(v)
     if args.autotune:
         target_entropy = -float(latent_dim)
+        if args.latent_regularizer == "prior":  # the target of E[log pi - log p] is target_kl nats per latent entry
+            target_entropy = args.target_kl * target_entropy
         log_alpha = torch.zeros(1, requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
@@ -826,6 +839,8 @@ def main(args: Args) -> str:
                 continue
             with torch.no_grad():
                 next_latents, next_log_pi, _ = policy.get_action(data.next_observations)
+                if args.latent_regularizer == "prior":  # the soft value's bonus: -KL to the prior, not the entropy
+                    next_log_pi = next_log_pi - model.prior_log_prob(data.next_observations, next_latents)
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
@@ -851,6 +866,8 @@ def main(args: Args) -> str:
                 qf2.requires_grad_(False)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     latents, log_pi, _ = policy.get_action(data.observations)
+                    if args.latent_regularizer == "prior":  # SPiRL: stay near where the decoder was trained
+                        log_pi = log_pi - model.prior_log_prob(data.observations, latents)
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoder learns too
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)

@@ -297,3 +297,50 @@ def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
     assert expected["charts/episodic_return"] and expected["losses/actor_loss"] and expected["losses/elbo"]
     assert expected["eval/episodic_return"]
     assert scalars(resumed) == expected
+
+
+def test_prior_log_prob_is_each_policys_part_under_the_prior_differentiable_in_v_only():
+    latent, policy, model = modules()
+    obs = torch.randn(8, OBS_DIM)
+    v = policy.get_action(obs)[0].detach().requires_grad_(True)
+    log_p = model.prior_log_prob(obs, v)
+    assert log_p.shape == (8, len(latent.policy_sizes))
+    mean, log_std = model.prior(obs)
+    starts = np.cumsum([0] + latent.policy_sizes)
+    for k, (a, b) in enumerate(zip(starts[:-1], starts[1:])):  # torch's own distributions, independently
+        base = torch.distributions.Normal(mean[:, a:b], log_std[:, a:b].exp())
+        tanh = torch.distributions.TransformedDistribution(base, [torch.distributions.TanhTransform()])
+        torch.testing.assert_close(log_p[:, k], tanh.log_prob(v[:, a:b].clamp(-1 + 1e-4, 1 - 1e-4)).sum(-1), rtol=1e-4, atol=1e-4)
+    log_p.sum().backward()
+    assert v.grad.abs().sum() > 0 and all(p.grad is None for p in model.priors.parameters())
+
+
+def test_the_prior_regularizer_alone_pulls_the_latent_policies_onto_the_prior():
+    # the actor loss of --latent-regularizer prior without the critic: E[log pi(v | o) - log p(v | o)], the KL
+    # from each latent policy to the prior; minimizing it must bring every policy to the prior (KL -> about 0)
+    latent, policy, model = modules()
+    with torch.no_grad():  # a prior away from the policies' start: means 0.5 (pre-tanh), std 0.3
+        for prior in model.priors:
+            prior.net[-1].weight.zero_()
+            out = prior.net[-1].bias.shape[0] // 2
+            prior.net[-1].bias[:out] = 0.5
+            prior.net[-1].bias[out:] = math.atanh((math.log(0.3) + 5) / 3.5 - 1)
+    obs = torch.randn(256, OBS_DIM, generator=torch.Generator().manual_seed(1))
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+
+    def kl():
+        v, log_pis, _ = policy.get_action(obs)
+        return (log_pis - model.prior_log_prob(obs, v)).mean(0)  # one Monte Carlo KL per policy
+
+    torch.manual_seed(0)
+    start = kl().detach()
+    for _ in range(300):
+        loss = kl().sum()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    end = torch.stack([kl().detach() for _ in range(20)]).mean(0)
+    assert (start > 1.0).all() and (end.abs() < 0.1).all(), (start, end)
+    mean, log_std = policy.actors[0](obs[:, latent.policy_obs[0]])
+    torch.testing.assert_close(mean.mean().item(), 0.5, atol=0.05, rtol=0)
+    torch.testing.assert_close(log_std.exp().mean().item(), 0.3, atol=0.03, rtol=0)

@@ -308,3 +308,18 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
     with pytest.raises(ValueError, match=message):
         laser_sac.main(tiny_args(tmp_path, **overrides))
     assert not (tmp_path / "runs").exists()
+
+
+def test_prior_log_prob_is_the_priors_tanh_gaussian_density_differentiable_in_v_only():
+    torch.manual_seed(0)
+    obs_dim, space = 6, gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    policy, model = laser_sac.Actor(obs_dim, 4, 16), laser_sac.LatentActionModel(obs_dim, space, 4, 16, 16)
+    obs = torch.randn(8, obs_dim)
+    v = policy.get_action(obs)[0].detach().requires_grad_(True)
+    log_p = model.prior_log_prob(obs, v)
+    mean, log_std = model.prior(obs)
+    tanh = torch.distributions.TransformedDistribution(torch.distributions.Normal(mean, log_std.exp()),
+                                                       [torch.distributions.TanhTransform()])
+    torch.testing.assert_close(log_p[:, 0], tanh.log_prob(v.clamp(-1 + 1e-4, 1 - 1e-4)).sum(-1), rtol=1e-4, atol=1e-4)
+    log_p.sum().backward()
+    assert log_p.shape == (8, 1) and v.grad.abs().sum() > 0 and all(p.grad is None for p in model.prior.parameters())

@@ -54,7 +54,10 @@ def weight_summary(checkpoint):
 
 
 def record_run(script, tmp_path):
-    module, args = tiny_args(script, tmp_path, save_model=True)
+    module = importlib.import_module(script)
+    # the recording predates --latent-regularizer (LASER, CLAS): its runs had the paper's entropy bonus
+    paper = {"latent_regularizer": "entropy"} if "latent_regularizer" in module.Args.__dataclass_fields__ else {}
+    module, args = tiny_args(script, tmp_path, save_model=True, **paper)
     torch.set_num_threads(1)
     run_dir = module.main(args)
     return {"scalars": scalars(run_dir), "weights": weight_summary(final_checkpoint(run_dir))}

@@ -1,0 +1,39 @@
+"""Every algorithm learns the cooperative toy task (envs.CooperativeBar) within 4,000 steps.
+
+The toy is pure numpy: two agents move the ends of a bar, and the team is paid for the bar's
+centre at a goal and its length kept (README, Tasks). Over 200 episodes uniform random actions
+earn -33.7 (std 12.8 per episode) and zero actions -27.8; a scripted controller -1.1. The check:
+the mean action's return over 20 evaluation episodes after 4,000 steps (500 of them random or,
+for LASER and CLAS, the warm-up) is above -24, about 3 standard errors of a 20-episode mean above
+the zero action. Measured, seeds 1 and 2: SINGLE -14.8 and -14.5, SHARED_Q -13.2 and -17.0,
+FULL_DEC -9.6 and -11.1, LASER -15.3 and -13.4, CLAS -17.3 and -17.4. With the paper's entropy
+bonus in latent space (`--latent-regularizer entropy`) CLAS ends at -56.0 and -71.2 and LASER at
+-55.2 and -22.8, below random or barely above it (README, CLAS design notes).
+"""
+
+import importlib
+
+import pytest
+
+from helpers import scalars
+
+THRESHOLD = -24.0
+SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
+
+
+def toy_run(script, tmp_path, seed=1, **overrides):
+    module = importlib.import_module(script)
+    fields = module.Args.__dataclass_fields__
+    args = dict(env="cooperative-bar", seed=seed, total_timesteps=4000, batch_size=64, hidden_dim=64, buffer_size=10_000,
+                eval_frequency=4000, eval_episodes=20, runs_dir=str(tmp_path))
+    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 500
+    if "model_hidden_dim" in fields:
+        args["model_hidden_dim"] = 64
+    args.update(overrides)
+    run = module.main(module.Args(**args))
+    return scalars(run)["eval/episodic_return"][-1][1]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_algorithm_beats_the_random_policy_on_the_toy_task(tmp_path, script):
+    assert toy_run(script, tmp_path) > THRESHOLD
