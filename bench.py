@@ -420,25 +420,28 @@ def train_table(args):
         for algorithm in args.algorithms:
             sps = [training_sps(algorithm, args, runs_dir, num_envs=n) for n in args.num_envs]
             bench_sps = training_sps(algorithm, args, runs_dir, **BENCHMARK_SCHEDULE)
+            idle_sps = training_sps(algorithm, args, runs_dir, train_frequency=10**9)  # acting, no update
             flops = flops_per_update_step(algorithm, args, runs_dir)
+            update_s = 1 / sps[0] - 1 / idle_sps
             ratios = [f"{s / sps[0]:.2f}x" for s in sps[1:]]
             rows.append([f"`{algorithm}.py`", *(f"{s:.1f}" for s in sps), *ratios, f"{bench_sps:.1f}",
-                         f"{bench_sps / sps[0]:.2f}x", f"{1e3 / sps[0]:.1f}", f"{flops / 1e9:.2f}",
-                         f"{flops * sps[0] / 1e9:.0f}"])
+                         f"{bench_sps / sps[0]:.2f}x", f"{1e3 / sps[0]:.1f}", f"{update_s * 1e3:.1f}",
+                         f"{flops / 1e9:.2f}", f"{flops / update_s / 1e9:.0f}"])
             print(f"  {algorithm} done", flush=True)
     n = args.num_envs
     header = ["script", *(f"steps/s, {k} env{'s' * (k > 1)}" for k in n), *(f"{k} vs {n[0]}" for k in n[1:]),
               "steps/s, benchmark schedule", f"benchmark vs {n[0]} env{'s' * (n[0] > 1)}",
-              f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)", "GFLOP per update step",
-              "GFLOP/s over the whole step"]
+              f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)", "ms per update",
+              "GFLOP per update", "GFLOP/s in the update"]
     return (f"dual-arm-lift, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
             f"training), then {args.train_steps} steps timed after the first 100; evaluation off, {args.torch_threads} "
             "torch thread(s). The env columns: one update per environment step at every --num-envs, batch 256. "
             "The benchmark schedule: one environment, robosuite's SAC benchmark's 2 updates after every 5th step, "
-            "batch 128 (`--train-frequency 5 --gradient-steps 2 --batch-size 128`). GFLOP per update step: the "
+            "batch 128 (`--train-frequency 5 --gradient-steps 2 --batch-size 128`). ms per update: the time per step "
+            "minus that of a run that acts but never updates (`--train-frequency 1000000000`). GFLOP per update: the "
             "arithmetic of one step with one update, batch 256, counted with torch's FlopCounterMode in the script's "
-            "own code (the latent model's update included); over the first column's time per step, env step included, "
-            "it gives the rate the step computes at.\n\n"
+            "own code (the latent model's update included; choosing the action, under 1%, too); over the update's "
+            "time it gives the rate the update computes at.\n\n"
             + markdown(header, rows))
 
 

@@ -239,8 +239,9 @@ def test_train_table_times_each_script_at_one_and_two_envs_and_the_benchmark_sch
     assert float(cells[1]) > 0 and float(cells[2]) > 0 and float(cells[4]) > 0
     assert cells[3].endswith("x") and abs(float(cells[3][:-1]) - float(cells[2]) / float(cells[1])) < 0.02  # from unrounded rates
     assert cells[5].endswith("x") and abs(float(cells[5][:-1]) - float(cells[4]) / float(cells[1])) < 0.02
+    assert 0 < float(cells[7]) < float(cells[6])  # the update: part of the step
     # sac_single at dual-arm-lift's sizes, batch 256: 0.66 GFLOP per update step (counted in issue #11)
-    assert 0.5 < float(cells[7]) < 0.8
+    assert 0.5 < float(cells[8]) < 0.8 and float(cells[9]) > 0
 
 
 def test_flop_count_of_an_update_step_grows_with_the_batch():
