@@ -230,14 +230,7 @@ def run_local(commands, workers, logs, env=None, progress=True):
         except Exception as error:  # noqa: BLE001 (e.g. an unwritable log): this run failed, never silently; the others go on
             result.status, result.error = "FAILED", f"{type(error).__name__}: {error}"
 
-    pool = ThreadPoolExecutor(max_workers=workers)
-    futures = [pool.submit(run_one, i) for i in range(len(commands))]
-    bar = tqdm(total=len(commands), desc="runs", unit="run", disable=not progress, file=sys.stderr)
-    try:
-        for _ in as_completed(futures):
-            bar.update()
-            bar.set_postfix(failed=sum(r.status == "FAILED" for r in results))
-    except KeyboardInterrupt:
+    def stop_children():
         stopping.set()
         with lock:
             children = [child for child in running.values() if child.poll() is None]
@@ -249,8 +242,22 @@ def run_local(commands, workers, logs, env=None, progress=True):
                 child.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 child.kill()
+
+    # Everything after the first child can start sits inside the try: an interrupt (Ctrl-C, or SIGTERM
+    # through main's handler) that lands while the runs are submitted or the bar is built must stop the
+    # children too; escaping, it would leave the pool's threads waiting on them at exit.
+    pool, bar = ThreadPoolExecutor(max_workers=workers), None
+    try:
+        futures = [pool.submit(run_one, i) for i in range(len(commands))]
+        bar = tqdm(total=len(commands), desc="runs", unit="run", disable=not progress, file=sys.stderr)
+        for _ in as_completed(futures):
+            bar.update()
+            bar.set_postfix(failed=sum(r.status == "FAILED" for r in results))
+    except KeyboardInterrupt:
+        stop_children()
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         pool.shutdown(wait=True, cancel_futures=True)
     return results
 

@@ -239,3 +239,40 @@ def test_slurm_job_function_raises_when_the_run_fails(tmp_path):
     with pytest.raises(RuntimeError, match="exited with 5"):
         benchmark.run_logged([sys.executable, "-c", "print('boom'); raise SystemExit(5)"], log, str(tmp_path), 1)
     assert "boom" in read(log)
+
+
+def test_an_interrupt_during_the_runners_setup_still_stops_the_children(tmp_path, monkeypatch):
+    # An interrupt can land anywhere, also between the runs' start and the loop that waits on them (a
+    # SIGTERM under load did: the runner then hung on its worker threads). Deterministic: the progress bar,
+    # built after the runs are submitted, raises KeyboardInterrupt once both children have started.
+    scripts = fake_scripts(tmp_path, sleep=120)
+    runs = tmp_path / "runs"
+    args = benchmark.Args(algos=("algo_a",), envs=("e",), seeds=(1, 2, 3), workers=2, scripts_dir=scripts, runs_dir=str(runs))
+    pid_files = [runs / "1.pid", runs / "2.pid"]
+
+    def interrupted_bar(*a, **k):
+        for _ in range(600):  # until both children run (a liveness bound, not a speed check)
+            if all(p.exists() and p.read_text() for p in pid_files):
+                break
+            time.sleep(0.1)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(benchmark, "tqdm", interrupted_bar)
+    children = []
+    try:
+        results = benchmark.run_local(benchmark.build_commands(args), 2, benchmark.log_paths(args))
+        children = [int(p.read_text()) for p in pid_files]
+    except KeyboardInterrupt:
+        pytest.fail("the interrupt escaped run_local, leaving its children running")
+    finally:  # on a runner with the fault the interrupt escapes: stop the children it left behind
+        for p in pid_files:
+            if p.exists() and p.read_text():
+                try:
+                    os.kill(int(p.read_text()), signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+    assert [r.status for r in results] == ["INTERRUPTED", "INTERRUPTED", "not run"]
+    assert benchmark.interrupted(results)
+    for pid in children:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
