@@ -164,8 +164,8 @@ class Args:
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
     decoder_std: float | None = 0.1
     """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
-    latent_regularizer: Literal["prior", "entropy"] = "prior"
-    """what the temperature weighs in the latent policies' loss: "prior", log pi - log p(v | o), the KL to the latent model's prior (SPiRL; default, see the README), or "entropy", log pi (the paper: SAC's own entropy bonus)"""
+    latent_regularizer: Literal["entropy", "prior"] = "entropy"
+    """what the temperature weighs in the latent policies' loss: "entropy", log pi (the paper: SAC's own bonus), or "prior", log pi - log p(v | o), the KL to the latent model's prior (SPiRL; learns the toy task, diverged on peg-in-hole: README)"""
     target_kl: float = 0.5
     """with --latent-regularizer prior: the temperature's target for E[log pi - log p], nats per latent dimension"""
     dynamics_weight: float = 0.0
