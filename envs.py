@@ -724,8 +724,8 @@ class StockRobosuite(gym.Env):
         if unknown:
             raise ValueError(f"unknown robot(s) {unknown}; valid robots: {sorted(robosuite.ALL_ROBOTS)}")
         arm = load_part_controller_config(default_controller=controller)
-        if env_name not in ("TwoArmPegInHole", "TwoArmLift") or make_kwargs.get("gripper_types", "default") is not None:
-            arm["gripper"] = {"type": "GRIP"}  # robots with a gripper need its part controller
+        if env_name != "TwoArmPegInHole" and make_kwargs.get("gripper_types", "default") is not None:
+            arm["gripper"] = {"type": "GRIP"}  # robots with a gripper (all but TwoArmPegInHole's) need its part controller
         self.sim_env = robosuite.make(
             env_name, robots=list(robots), controller_configs={"type": "CLAS_BASIC", "body_parts": {"right": arm}},
             has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True,
