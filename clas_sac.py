@@ -157,9 +157,11 @@ class Args:
     decoder_std: float | None = 0.1
     """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
     latent_regularizer: Literal["entropy", "prior"] = "entropy"
-    """what the temperature weighs in the latent policies' loss: "entropy", log pi (the paper: SAC's own bonus), or "prior", log pi - log p(v | o), the KL to the latent model's prior (SPiRL; learns the toy task, diverged on peg-in-hole: README)"""
+    """what the temperature weighs in the latent policies' loss: "entropy", log pi (the paper: SAC's own bonus), or "prior", KL(pi_k(. | o_k) || p_k(. | o_k)) in closed form, the KL to the latent model's prior (SPiRL; README)"""
     target_kl: float = 0.5
-    """with --latent-regularizer prior: the temperature's target for E[log pi - log p], nats per latent dimension"""
+    """with --latent-regularizer prior: the temperature's target for KL(pi_k || p_k), nats per latent dimension"""
+    actor_trains_decoders: bool = True
+    """whether the actor loss also trains the decoders, through the decoded action (the paper: "the policy updates also affect the decoder"); off, the ELBO alone trains them"""
     mask_shared_latent: bool = False
     """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
     save_latents: bool = False
@@ -312,6 +314,11 @@ class Policy(nn.Module):
         """The mean latent action of every policy, drawing no noise from any random stream."""
         return torch.cat([torch.tanh(actor(obs[:, index])[0]) for actor, index in zip(self.actors, self.latent.policy_obs)], 1)
 
+    def gaussians(self, obs):
+        """Pre-tanh mean and log-std of every policy, concatenated in the latent's order."""
+        parts = [actor(obs[:, index]) for actor, index in zip(self.actors, self.latent.policy_obs)]
+        return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+
 
 class SharedNoise:
     """The random stream every agent's copy of pi_c samples from while exploring: a generator seeded
@@ -433,14 +440,17 @@ class LatentActionModel(nn.Module):
         parts = [prior(obs[:, o]) for prior, o in zip(self.priors, self.latent.policy_obs)]
         return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
 
-    def prior_log_prob(self, obs, v):
-        """log p_k(v_k | o_k) of each policy's part of v, (batch, n_policies): differentiable in v, not in the
-        prior, which the ELBO alone trains (the latent policies' regularizer, --latent-regularizer prior)."""
+    def prior_kl(self, obs, mean, log_std):
+        """KL(pi_k(. | o_k) || p_k(. | o_k)) of each policy, (batch, n_policies), for policies given by their
+        pre-tanh `mean`, `log_std` (Policy.gaussians): the latent policies' regularizer, --latent-regularizer prior.
+        In closed form, not log pi(v) - log p(v) at a sample: that needs atanh(v), clamped where tanh saturates,
+        and the clamp leaves a saturated policy without the gradient back to the prior. Differentiable in the
+        policy, not in the prior, which the ELBO alone trains."""
         with torch.no_grad():
-            parts = [prior(obs[:, o]) for prior, o in zip(self.priors, self.latent.policy_obs)]
+            mean_p, log_std_p = self.prior(obs)
         starts = np.cumsum([0] + self.latent.policy_sizes)
-        return torch.stack([tanh_gaussian_log_prob(v[:, a:b], mean, log_std)
-                            for (mean, log_std), a, b in zip(parts, starts[:-1], starts[1:])], 1)
+        return torch.stack([gaussian_kl(mean[:, a:b], log_std[:, a:b], mean_p[:, a:b], log_std_p[:, a:b])
+                            for a, b in zip(starts[:-1], starts[1:])], 1)
 
     def elbo_terms(self, obs, actions):
         """Per sample: reconstruction log-likelihood E_q[log p(u | o, v)] (one reparameterised sample),
@@ -772,15 +782,16 @@ def main(args: Args) -> str:
     qf2_target.load_state_dict(qf2.state_dict())
     # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
     q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
-    # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method)
-    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoders.parameters()), lr=args.policy_lr, fused=True)
+    # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method; --no-actor-trains-decoders: the ELBO alone)
+    decoders = list(model.decoders.parameters()) if args.actor_trains_decoders else []
+    actor_optimizer = optim.Adam(list(policy.parameters()) + decoders, lr=args.policy_lr, fused=True)
     model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr, fused=True)
 
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per latent policy:
     # keep each policy's entropy near -dim(v_k)
     if args.autotune:
         target_entropy = -torch.tensor(latent.policy_sizes, dtype=torch.float32, device=device)
-        if args.latent_regularizer == "prior":  # the target of E[log pi_k - log p_k] is target_kl nats per latent entry
+        if args.latent_regularizer == "prior":  # the target of KL(pi_k || p_k) is target_kl nats per latent entry
             target_entropy = args.target_kl * target_entropy
         log_alpha = torch.zeros(len(latent.policy_sizes), requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
@@ -904,7 +915,7 @@ def main(args: Args) -> str:
             with torch.no_grad():
                 next_latents, next_log_pis, _ = policy.get_action(data.next_observations)
                 if args.latent_regularizer == "prior":  # the soft value's bonus: -KL to the prior, not the entropy
-                    next_log_pis = next_log_pis - model.prior_log_prob(data.next_observations, next_latents)
+                    next_log_pis = model.prior_kl(data.next_observations, *policy.gaussians(data.next_observations))
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
@@ -928,10 +939,11 @@ def main(args: Args) -> str:
                 # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
                 qf1.requires_grad_(False)
                 qf2.requires_grad_(False)
+                model.decoders.requires_grad_(args.actor_trains_decoders)  # off: dQ/dv still flows through them
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     latents, log_pis, _ = policy.get_action(data.observations)
                     if args.latent_regularizer == "prior":  # SPiRL: stay near where the decoders were trained
-                        log_pis = log_pis - model.prior_log_prob(data.observations, latents)
+                        log_pis = model.prior_kl(data.observations, *policy.gaussians(data.observations))
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoders learn too
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
@@ -954,6 +966,7 @@ def main(args: Args) -> str:
                         alpha = log_alpha.exp().detach()
                 qf1.requires_grad_(True)
                 qf2.requires_grad_(True)
+                model.decoders.requires_grad_(True)
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if update_step % args.target_network_frequency == 0:

@@ -165,9 +165,11 @@ class Args:
     decoder_std: float | None = 0.1
     """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
     latent_regularizer: Literal["entropy", "prior"] = "entropy"
-    """what the temperature weighs in the latent policies' loss: "entropy", log pi (the paper: SAC's own bonus), or "prior", log pi - log p(v | o), the KL to the latent model's prior (SPiRL; learns the toy task, diverged on peg-in-hole: README)"""
+    """what the temperature weighs in the latent policies' loss: "entropy", log pi (the paper: SAC's own bonus), or "prior", KL(pi(. | o) || p(. | o)) in closed form, the KL to the latent model's prior (SPiRL; README)"""
     target_kl: float = 0.5
-    """with --latent-regularizer prior: the temperature's target for E[log pi - log p], nats per latent dimension"""
+    """with --latent-regularizer prior: the temperature's target for KL(pi || p), nats per latent dimension"""
+    actor_trains_decoders: bool = True
+    """whether the actor loss also trains the decoder, through the decoded action (as CLAS's: "the policy updates also affect the decoder"); off, the ELBO alone trains it"""
     dynamics_weight: float = 0.0
     """weight of LASER's latent dynamics term, the MSE of o' predicted from (o, v) (0: off, no dynamics model; Allshire et al. 2021 use it)"""
     save_latents: bool = False
@@ -379,12 +381,15 @@ class LatentActionModel(nn.Module):
         kl = gaussian_kl(mean_q, log_std_q, *self.prior(obs))
         return reconstruction, kl, torch.tanh(mean_u) * self.action_scale + self.action_bias, v
 
-    def prior_log_prob(self, obs, v):
-        """log p(v | o), (batch, 1): differentiable in v, not in the prior, which the ELBO alone trains (the
-        latent policy's regularizer, --latent-regularizer prior)."""
+    def prior_kl(self, obs, mean, log_std):
+        """KL(pi(. | o) || p(. | o)), (batch, 1), for a policy given by its pre-tanh `mean`, `log_std` (Actor's
+        forward): the latent policy's regularizer, --latent-regularizer prior. In closed form, not log pi(v) -
+        log p(v) at a sample: that needs atanh(v), clamped where tanh saturates, and the clamp leaves a saturated
+        policy without the gradient back to the prior. Differentiable in the policy, not in the prior, which the
+        ELBO alone trains."""
         with torch.no_grad():
-            mean, log_std = self.prior(obs)
-        return tanh_gaussian_log_prob(v, mean, log_std).unsqueeze(1)
+            mean_p, log_std_p = self.prior(obs)
+        return gaussian_kl(mean, log_std, mean_p, log_std_p).unsqueeze(1)
 
     def predict_next_obs(self, obs, v):
         """LASER's latent dynamics: the next observation predicted from o and the latent action v."""
@@ -705,14 +710,16 @@ def main(args: Args) -> str:
     qf2_target.load_state_dict(qf2.state_dict())
     # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
     q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
-    # the actor loss trains the policy and, through the decoded actions, the decoder (as CLAS's, paper Method)
-    actor_optimizer = optim.Adam(list(policy.parameters()) + list(model.decoder.parameters()), lr=args.policy_lr, fused=True)
+    # the actor loss trains the policy and, through the decoded actions, the decoder (as CLAS's, paper Method;
+    # --no-actor-trains-decoders: the ELBO alone)
+    decoders = list(model.decoder.parameters()) if args.actor_trains_decoders else []
+    actor_optimizer = optim.Adam(list(policy.parameters()) + decoders, lr=args.policy_lr, fused=True)
     model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr, fused=True)
 
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5): keep the latent policy's entropy near -dim(v)
     if args.autotune:
         target_entropy = -float(latent_dim)
-        if args.latent_regularizer == "prior":  # the target of E[log pi - log p] is target_kl nats per latent entry
+        if args.latent_regularizer == "prior":  # the target of KL(pi || p) is target_kl nats per latent entry
             target_entropy = args.target_kl * target_entropy
         log_alpha = torch.zeros(1, requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
@@ -840,7 +847,7 @@ def main(args: Args) -> str:
             with torch.no_grad():
                 next_latents, next_log_pi, _ = policy.get_action(data.next_observations)
                 if args.latent_regularizer == "prior":  # the soft value's bonus: -KL to the prior, not the entropy
-                    next_log_pi = next_log_pi - model.prior_log_prob(data.next_observations, next_latents)
+                    next_log_pi = model.prior_kl(data.next_observations, *policy(data.next_observations))
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
@@ -864,10 +871,11 @@ def main(args: Args) -> str:
                 # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
                 qf1.requires_grad_(False)
                 qf2.requires_grad_(False)
+                model.decoder.requires_grad_(args.actor_trains_decoders)  # off: dQ/dv still flows through it
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     latents, log_pi, _ = policy.get_action(data.observations)
                     if args.latent_regularizer == "prior":  # SPiRL: stay near where the decoder was trained
-                        log_pi = log_pi - model.prior_log_prob(data.observations, latents)
+                        log_pi = model.prior_kl(data.observations, *policy(data.observations))
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoder learns too
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
@@ -890,6 +898,7 @@ def main(args: Args) -> str:
                         alpha = log_alpha.exp().detach()
                 qf1.requires_grad_(True)
                 qf2.requires_grad_(True)
+                model.decoder.requires_grad_(True)
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if update_step % args.target_network_frequency == 0:

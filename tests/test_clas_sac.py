@@ -299,25 +299,33 @@ def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
     assert scalars(resumed) == expected
 
 
-def test_prior_log_prob_is_each_policys_part_under_the_prior_differentiable_in_v_only():
+def test_prior_kl_is_each_policys_kl_to_the_prior_differentiable_in_the_policy_only():
     latent, policy, model = modules()
     obs = torch.randn(8, OBS_DIM)
-    v = policy.get_action(obs)[0].detach().requires_grad_(True)
-    log_p = model.prior_log_prob(obs, v)
-    assert log_p.shape == (8, len(latent.policy_sizes))
-    mean, log_std = model.prior(obs)
+    mean, log_std = policy.gaussians(obs)
+    torch.testing.assert_close(torch.tanh(mean), policy.get_action(obs)[2])  # the same policies get_action samples
+    kl = model.prior_kl(obs, mean, log_std)
+    assert kl.shape == (8, len(latent.policy_sizes))
+    prior_mean, prior_log_std = model.prior(obs)
     starts = np.cumsum([0] + latent.policy_sizes)
+    tanh = [torch.distributions.TanhTransform()]
     for k, (a, b) in enumerate(zip(starts[:-1], starts[1:])):  # torch's own distributions, independently
-        base = torch.distributions.Normal(mean[:, a:b], log_std[:, a:b].exp())
-        tanh = torch.distributions.TransformedDistribution(base, [torch.distributions.TanhTransform()])
-        torch.testing.assert_close(log_p[:, k], tanh.log_prob(v[:, a:b].clamp(-1 + 1e-4, 1 - 1e-4)).sum(-1), rtol=1e-4, atol=1e-4)
-    log_p.sum().backward()
-    assert v.grad.abs().sum() > 0 and all(p.grad is None for p in model.priors.parameters())
+        pi = torch.distributions.Normal(mean[:, a:b].detach(), log_std[:, a:b].detach().exp())
+        p = torch.distributions.Normal(prior_mean[:, a:b].detach(), prior_log_std[:, a:b].detach().exp())
+        torch.testing.assert_close(kl[:, k], torch.distributions.kl_divergence(pi, p).sum(-1))
+        # and it is the KL of the tanh-Gaussians over v: a Monte Carlo estimate in v's own space agrees
+        pi_v, p_v = torch.distributions.TransformedDistribution(pi, tanh), torch.distributions.TransformedDistribution(p, tanh)
+        v = pi_v.sample((4000,)).clamp(-1 + 1e-6, 1 - 1e-6)
+        estimate = (pi_v.log_prob(v) - p_v.log_prob(v)).sum(-1).mean(0)
+        torch.testing.assert_close(kl[:, k].detach(), estimate, rtol=0.1, atol=0.1)
+    kl.sum().backward()
+    assert all(p.grad is not None for p in policy.parameters()) and all(p.grad is None for p in model.priors.parameters())
 
 
-def test_the_prior_regularizer_alone_pulls_the_latent_policies_onto_the_prior():
-    # the actor loss of --latent-regularizer prior without the critic: E[log pi(v | o) - log p(v | o)], the KL
-    # from each latent policy to the prior; minimizing it must bring every policy to the prior (KL -> about 0)
+def test_the_prior_regularizer_alone_pulls_saturated_latent_policies_back_onto_the_prior():
+    # the actor loss of --latent-regularizer prior without the critic: KL(pi_k || p_k). Minimizing it must bring every
+    # policy to the prior, also from pre-tanh means of 6, where tanh saturates (|v| > 1 - 1e-4): the failure seen on
+    # dual-arm-peg-in-hole, where a sampled log pi - log p, clamped there, gave no gradient back (README)
     latent, policy, model = modules()
     with torch.no_grad():  # a prior away from the policies' start: means 0.5 (pre-tanh), std 0.3
         for prior in model.priors:
@@ -325,22 +333,52 @@ def test_the_prior_regularizer_alone_pulls_the_latent_policies_onto_the_prior():
             out = prior.net[-1].bias.shape[0] // 2
             prior.net[-1].bias[:out] = 0.5
             prior.net[-1].bias[out:] = math.atanh((math.log(0.3) + 5) / 3.5 - 1)
+        for actor in policy.actors:  # saturated policies
+            actor.fc_mean.bias.fill_(6.0)
     obs = torch.randn(256, OBS_DIM, generator=torch.Generator().manual_seed(1))
     optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
 
     def kl():
-        v, log_pis, _ = policy.get_action(obs)
-        return (log_pis - model.prior_log_prob(obs, v)).mean(0)  # one Monte Carlo KL per policy
+        return model.prior_kl(obs, *policy.gaussians(obs)).mean(0)
 
-    torch.manual_seed(0)
+    assert (torch.tanh(policy.gaussians(obs)[0]).abs() > 1 - 1e-4).float().mean() > 0.5
     start = kl().detach()
-    for _ in range(300):
+    for _ in range(1000):
         loss = kl().sum()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    end = torch.stack([kl().detach() for _ in range(20)]).mean(0)
-    assert (start > 1.0).all() and (end.abs() < 0.1).all(), (start, end)
-    mean, log_std = policy.actors[0](obs[:, latent.policy_obs[0]])
+    end = kl().detach()
+    assert (start > 20.0).all() and (end < 0.05).all(), (start, end)
+    mean, log_std = policy.gaussians(obs)
     torch.testing.assert_close(mean.mean().item(), 0.5, atol=0.05, rtol=0)
     torch.testing.assert_close(log_std.exp().mean().item(), 0.3, atol=0.03, rtol=0)
+
+
+@pytest.mark.parametrize("actor_trains_decoders", [True, False])
+def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(tmp_path, monkeypatch, actor_trains_decoders):
+    made = {"optimizers": [], "policies": [], "models": []}
+
+    class Recorded:  # the script's own classes, each instance kept
+        def __init__(self, key, cls):
+            self.key, self.cls = key, cls
+
+        def __call__(self, *args, **kwargs):
+            made[self.key].append(self.cls(*args, **kwargs))
+            return made[self.key][-1]
+
+    monkeypatch.setattr(clas_sac.optim, "Adam", Recorded("optimizers", torch.optim.Adam))
+    monkeypatch.setattr(clas_sac, "Policy", Recorded("policies", clas_sac.Policy))
+    monkeypatch.setattr(clas_sac, "LatentActionModel", Recorded("models", clas_sac.LatentActionModel))
+    clas_sac.main(tiny_args(tmp_path, actor_trains_decoders=actor_trains_decoders))
+    (policy,), (model,) = made["policies"], made["models"]
+    held = [{id(p) for group in o.param_groups for p in group["params"]} for o in made["optimizers"]]
+    policy_ids, decoder_ids = {id(p) for p in policy.parameters()}, {id(p) for p in model.decoders.parameters()}
+    (actor,) = [h for h in held if policy_ids & h]
+    assert actor == policy_ids | (decoder_ids if actor_trains_decoders else set())
+    (elbo,) = [h for h in held if decoder_ids <= h and h != actor]  # the model optimizer trains them in both cases
+    assert elbo == {id(p) for p in model.parameters()}
+    # the actor's steps ran (its Adam state counts them)
+    (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
+    assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())
+    assert all(p.requires_grad for p in model.decoders.parameters())  # unfrozen again after the actor step

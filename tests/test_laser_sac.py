@@ -310,16 +310,54 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
     assert not (tmp_path / "runs").exists()
 
 
-def test_prior_log_prob_is_the_priors_tanh_gaussian_density_differentiable_in_v_only():
+def test_prior_kl_is_the_policys_kl_to_the_prior_and_pulls_a_saturated_policy_back():
     torch.manual_seed(0)
     obs_dim, space = 6, gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
     policy, model = laser_sac.Actor(obs_dim, 4, 16), laser_sac.LatentActionModel(obs_dim, space, 4, 16, 16)
-    obs = torch.randn(8, obs_dim)
-    v = policy.get_action(obs)[0].detach().requires_grad_(True)
-    log_p = model.prior_log_prob(obs, v)
-    mean, log_std = model.prior(obs)
-    tanh = torch.distributions.TransformedDistribution(torch.distributions.Normal(mean, log_std.exp()),
-                                                       [torch.distributions.TanhTransform()])
-    torch.testing.assert_close(log_p[:, 0], tanh.log_prob(v.clamp(-1 + 1e-4, 1 - 1e-4)).sum(-1), rtol=1e-4, atol=1e-4)
-    log_p.sum().backward()
-    assert log_p.shape == (8, 1) and v.grad.abs().sum() > 0 and all(p.grad is None for p in model.prior.parameters())
+    obs = torch.randn(256, obs_dim)
+    mean, log_std = policy(obs)
+    kl = model.prior_kl(obs, mean, log_std)
+    prior_mean, prior_log_std = model.prior(obs)
+    pi = torch.distributions.Normal(mean.detach(), log_std.detach().exp())
+    p = torch.distributions.Normal(prior_mean.detach(), prior_log_std.detach().exp())
+    torch.testing.assert_close(kl[:, 0], torch.distributions.kl_divergence(pi, p).sum(-1))  # torch's own, independently
+    kl.sum().backward()
+    assert kl.shape == (256, 1) and all(p.grad is None for p in model.prior.parameters())
+    with torch.no_grad():  # saturated: |tanh(6)| > 1 - 1e-4, where a clamped sample estimate has no gradient back
+        policy.fc_mean.bias.fill_(6.0)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    start = model.prior_kl(obs, *policy(obs)).mean().item()
+    for _ in range(1000):
+        loss = model.prior_kl(obs, *policy(obs)).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert start > 20.0 and loss.item() < 0.2, (start, loss.item())  # the prior varies with o: close, not exact
+
+
+@pytest.mark.parametrize("actor_trains_decoders", [True, False])
+def test_the_actor_optimizer_holds_the_decoder_only_when_the_actor_trains_it(tmp_path, monkeypatch, actor_trains_decoders):
+    made = {"optimizers": [], "policies": [], "models": []}
+
+    class Recorded:  # the script's own classes, each instance kept
+        def __init__(self, key, cls):
+            self.key, self.cls = key, cls
+
+        def __call__(self, *args, **kwargs):
+            made[self.key].append(self.cls(*args, **kwargs))
+            return made[self.key][-1]
+
+    monkeypatch.setattr(laser_sac.optim, "Adam", Recorded("optimizers", torch.optim.Adam))
+    monkeypatch.setattr(laser_sac, "Actor", Recorded("policies", laser_sac.Actor))
+    monkeypatch.setattr(laser_sac, "LatentActionModel", Recorded("models", laser_sac.LatentActionModel))
+    laser_sac.main(tiny_args(tmp_path, actor_trains_decoders=actor_trains_decoders))
+    (policy,), (model,) = made["policies"], made["models"]
+    held = [{id(p) for group in o.param_groups for p in group["params"]} for o in made["optimizers"]]
+    policy_ids, decoder_ids = {id(p) for p in policy.parameters()}, {id(p) for p in model.decoder.parameters()}
+    (actor,) = [h for h in held if policy_ids & h]
+    assert actor == policy_ids | (decoder_ids if actor_trains_decoders else set())
+    (elbo,) = [h for h in held if decoder_ids <= h and h != actor]  # the model optimizer trains it in both cases
+    assert elbo == {id(p) for p in model.parameters()}
+    (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
+    assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())  # the actor's steps ran
+    assert all(p.requires_grad for p in model.decoder.parameters())  # unfrozen again after the actor step
