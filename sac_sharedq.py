@@ -473,10 +473,29 @@ def check_args(args):
 
 
 def save_checkpoint(path, checkpoint):
-    """Write atomically (temporary file, then rename): a run killed while saving leaves no corrupt checkpoint."""
+    """Write atomically (temporary file, then rename): a run killed while saving leaves no corrupt checkpoint.
+    Weights that are not finite are not saved (FloatingPointError), so the newest checkpoint is a good one."""
+    for name, part in checkpoint.items():  # the networks' state dicts and the buffer: flat dicts of tensors
+        if isinstance(part, dict):
+            for key, value in part.items():
+                if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
+                    raise FloatingPointError(f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)")
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
+
+
+class FiniteSummaryWriter(SummaryWriter):
+    """A SummaryWriter that ends the run with one clear error when a loss or diagnostic it logs is not finite.
+    Those values are read from the device for logging anyway: the check adds no read to the update step."""
+
+    def add_scalar(self, tag, scalar_value, global_step=None, *args, **kwargs):
+        if tag.startswith(("losses/", "diagnostics/")) and not np.isfinite(scalar_value):
+            self.flush()  # what was logged before stays readable
+            raise FloatingPointError(
+                f"step {global_step}: {tag} is {scalar_value}: the run diverged; its newest checkpoint is its last good one"
+            )
+        super().add_scalar(tag, scalar_value, global_step, *args, **kwargs)
 
 
 def load_checkpoint(path, env_id=None, device="cpu"):
@@ -619,7 +638,7 @@ def main(args: Args) -> str:
             config=vars(args), name=run_name, save_code=True,
         )
     # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
-    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
+    writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
