@@ -18,6 +18,15 @@ INTERRUPTED, not run), wall time and log. The exit status is 1 if any run failed
 Ctrl-C, which terminates the running children (their run directories keep the file
 `INCOMPLETE`, so plot.py skips them).
 
+A grid that is stopped (Ctrl-C, SIGTERM, a machine that goes down) continues with the same
+command plus `--resume`: a run whose directory in RUNS_DIR is finished (no `INCOMPLETE`) is
+skipped, one left `INCOMPLETE` continues from its newest checkpoint (the script's own `--resume`,
+in the same directory, its log appended to), and runs never started start. With
+`--checkpoint-interval N` every run saves a checkpoint with its replay buffer at about every N
+steps (`--save-model --save-buffer --save-interval N`), and the resumed grid logs the same numbers
+as an uninterrupted one. A run whose losses stop being finite ends with an error naming the step
+(its newest checkpoint is from before) and is reported FAILED.
+
 Workers: by default the usable cores // `--threads-per-run`, at least 1. A run is one process
 that alternates a simulator step (MuJoCo, one thread) and an SAC update (torch, one thread: the
 scripts' `--torch-threads 1`), so it keeps one core busy (99% CPU measured, Pendulum-v1) and
@@ -76,6 +85,10 @@ class Args:
     """cores one run keeps busy (one: the scripts alternate a simulator step and a 1-thread torch update)"""
     dry_run: bool = False
     """print the commands, one per line, and run nothing"""
+    checkpoint_interval: int | None = None
+    """add --save-model --save-buffer --save-interval N to every run: checkpoints with the replay buffer, from which --resume continues exactly"""
+    resume: bool = False
+    """continue a grid in RUNS_DIR: a run whose directory is finished (no INCOMPLETE) is skipped, one left INCOMPLETE continues from its newest checkpoint (the script's --resume), the others start"""
     backend: Literal["local", "slurm"] = "local"
     """where the runs go: this machine's process pool, or one Slurm job per run through submitit"""
     scripts_dir: str = REPO_DIR
@@ -98,12 +111,18 @@ class Result:
 
     command: list[str]
     log: str
-    status: str = "not run"  # "ok", "FAILED", "INTERRUPTED" or "not run"
+    status: str = "not run"  # "ok", "FAILED", "INTERRUPTED", "not run" or "skipped" (finished before, --resume)
     returncode: int | None = None
     wall_s: float | None = None
     error: str | None = None  # why it could not even start
+    resumed_from: str | None = None  # the checkpoint it continues from (--resume); its log is appended to
 
     def describe(self):
+        if self.status == "skipped":
+            return "skipped (finished before)"
+        if self.resumed_from is not None and self.error is None:
+            return f"{self.status}, resumed from {os.path.basename(self.resumed_from)}" + (
+                "" if self.returncode in (None, 0) else f" (rc={self.returncode})")
         if self.error is not None:
             return f"{self.status} ({self.error})"
         return self.status if self.returncode in (None, 0) else f"{self.status} (rc={self.returncode})"
@@ -154,6 +173,8 @@ def validate(args):
         raise SystemExit("benchmark.py: --workers must be at least 1")
     if args.threads_per_run < 1:
         raise SystemExit("benchmark.py: --threads-per-run must be at least 1")
+    if args.checkpoint_interval is not None and args.checkpoint_interval < 1:
+        raise SystemExit(f"benchmark.py: --checkpoint-interval must be at least 1, got {args.checkpoint_interval}")
     per_algo = {}
     for item in args.algo_extra:
         algo, sep, flags = item.partition("=")
@@ -171,11 +192,52 @@ def grid(args):
 def build_commands(args):
     """The command line of every run of the grid, in grid order (validates the arguments first)."""
     extra, per_algo = validate(args)
+    checkpoints = [] if args.checkpoint_interval is None else [
+        "--save-model", "--save-buffer", "--save-interval", str(args.checkpoint_interval)]
     return [
         [sys.executable, os.path.join(args.scripts_dir, f"{algo}.py"), "--env", env, "--seed", str(seed),
-         "--runs-dir", args.runs_dir, *extra, *per_algo.get(algo, [])]
+         "--runs-dir", args.runs_dir, *checkpoints, *extra, *per_algo.get(algo, [])]
         for algo, env, seed in grid(args)
     ]
+
+
+def exp_name(command, algo):
+    """The run's --exp-name (the last one given wins, as tyro reads them), else the scripts' default, the script's name."""
+    name = algo
+    for i, flag in enumerate(command):
+        if flag == "--exp-name" and i + 1 < len(command):
+            name = command[i + 1]
+        elif flag.startswith("--exp-name="):
+            name = flag.split("=", 1)[1]
+    return name
+
+
+def newest_checkpoint(run_dir):
+    """The checkpoint of the highest step in `run_dir`/checkpoints (None if none)."""
+    folder = os.path.join(run_dir, "checkpoints")
+    steps = {}
+    if os.path.isdir(folder):
+        for name in os.listdir(folder):
+            match = re.fullmatch(r"step_(\d+)\.pt", name)
+            if match:
+                steps[int(match.group(1))] = os.path.join(folder, name)
+    return steps[max(steps)] if steps else None
+
+
+def resume_state(runs_dir, command, algo, env, seed):
+    """What --resume does with one run: ("skip", run_dir) if a directory of it finished, ("resume", checkpoint)
+    for the newest checkpoint of its directories left INCOMPLETE, else ("start", None). Its directories are
+    `{env}__{exp_name}__{seed}__{time}` in RUNS_DIR, as the scripts name them."""
+    prefix = f"{env}__{exp_name(command, algo)}__{seed}__"
+    run_dirs = sorted(os.path.join(runs_dir, name) for name in os.listdir(runs_dir) if name.startswith(prefix)) \
+        if os.path.isdir(runs_dir) else []
+    for run_dir in run_dirs:
+        if not os.path.exists(os.path.join(run_dir, "INCOMPLETE")):
+            return "skip", run_dir
+    checkpoints = [c for c in map(newest_checkpoint, run_dirs) if c is not None]
+    if checkpoints:  # of several interrupted attempts, the one that got furthest
+        return "resume", max(checkpoints, key=lambda c: int(re.search(r"step_(\d+)\.pt$", c).group(1)))
+    return "start", None
 
 
 def log_paths(args):
@@ -197,14 +259,15 @@ def default_workers(threads_per_run):
     return max(1, cores // threads_per_run)
 
 
-def run_local(commands, workers, logs, env=None, progress=True):
+def run_local(commands, workers, logs, env=None, progress=True, resumed_from=None):
     """Run the commands, at most `workers` at once, each with its output in its log file.
 
     Returns one Result per command, in order. On Ctrl-C (KeyboardInterrupt) the running
     children are terminated and the runs not started stay "not run"; the interrupt is not
-    re-raised, so the caller reports every run either way.
+    re-raised, so the caller reports every run either way. `resumed_from`: per command, the
+    checkpoint it continues from or None; a resumed run's log is appended to, not overwritten.
     """
-    results = [Result(command, log) for command, log in zip(commands, logs)]
+    results = [Result(command, log, resumed_from=r) for command, log, r in zip(commands, logs, resumed_from or [None] * len(commands))]
     running, lock, stopping = {}, threading.Lock(), threading.Event()
 
     def run_one(i):
@@ -213,7 +276,7 @@ def run_local(commands, workers, logs, env=None, progress=True):
             return
         try:
             os.makedirs(os.path.dirname(result.log) or ".", exist_ok=True)
-            with open(result.log, "w") as log:
+            with open(result.log, "a" if result.resumed_from else "w") as log:
                 log.write(f"$ {shlex.join(result.command)}\n")
                 log.flush()
                 with lock:  # no new child once Ctrl-C has been seen
@@ -273,7 +336,7 @@ def report(results):
     for i, r in enumerate(results, 1):
         wall = "" if r.wall_s is None else f"{r.wall_s:.1f}"
         lines.append(f"| {i} | {r.describe()} | {wall} | {r.log} | `{shlex.join(r.command)}` |")
-    counts = {s: sum(r.status == s for r in results) for s in ("ok", "FAILED", "INTERRUPTED", "not run")}
+    counts = {s: sum(r.status == s for r in results) for s in ("ok", "FAILED", "INTERRUPTED", "not run", "skipped")}
     lines.append("")
     lines.append(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f" of {len(results)} runs")
     return "\n".join(lines)
@@ -282,7 +345,7 @@ def report(results):
 def run_logged(command, log, cwd, threads_per_run):
     """One Slurm job: the command, from `cwd`, with its output in `log`; raises if it fails, so Slurm marks the job FAILED."""
     os.makedirs(os.path.dirname(log) or ".", exist_ok=True)
-    with open(log, "w") as f:
+    with open(log, "a" if "--resume" in command else "w") as f:  # a resumed run's log goes on
         f.write(f"$ {shlex.join(command)}\n")
         f.flush()
         returncode = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -319,33 +382,42 @@ def raise_keyboard_interrupt(signum, frame):
 def main(args):
     """Run (or print) the grid; returns the exit status: 0 all ok, 1 a run failed, 130 interrupted."""
     commands = build_commands(args)
-    if args.dry_run:
-        for command in commands:
-            print(shlex.join(command))
-        return 0
     logs = log_paths(args)
+    states = [("start", None)] * len(commands)
+    if args.resume:  # finished runs are skipped; interrupted ones continue from their newest checkpoint
+        states = [resume_state(args.runs_dir, command, *run) for command, run in zip(commands, grid(args))]
+        commands = [command + ["--resume", where] if state == "resume" else command for command, (state, where) in zip(commands, states)]
+    todo = [i for i, (state, _) in enumerate(states) if state != "skip"]
+    if args.dry_run:
+        for command, (state, where) in zip(commands, states):
+            print(f"# skipped, finished in {where}: {shlex.join(command)}" if state == "skip" else shlex.join(command))
+        return 0
     if args.backend == "slurm":
         logs = [os.path.abspath(log) for log in logs]  # a job opens its log before it changes to this folder
-        jobs = submit_slurm(commands, logs, args)
-        for job, command, log in zip(jobs, commands, logs):
-            print(f"job {job.job_id}: {shlex.join(command)}  (log: {log})")
+        jobs = submit_slurm([commands[i] for i in todo], [logs[i] for i in todo], args)
+        for job, i in zip(jobs, todo):
+            print(f"job {job.job_id}: {shlex.join(commands[i])}  (log: {logs[i]})")
         return 0
     workers = args.workers or default_workers(args.threads_per_run)
-    print(f"{len(commands)} runs, {workers} at a time; logs in {os.path.join(args.runs_dir, 'logs')}", file=sys.stderr)
+    print(f"{len(todo)} runs ({len(commands) - len(todo)} skipped, finished before), {workers} at a time; logs in {os.path.join(args.runs_dir, 'logs')}", file=sys.stderr)
     # SIGTERM and SIGHUP (kill, a closed terminal) stop the grid like Ctrl-C: no orphaned runs
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGTERM, signal.SIGHUP):
             handlers[signum] = signal.signal(signum, raise_keyboard_interrupt)
     try:
-        results = run_local(commands, workers, logs, env=child_env(args.threads_per_run))
+        ran = run_local([commands[i] for i in todo], workers, [logs[i] for i in todo], env=child_env(args.threads_per_run),
+                        resumed_from=[states[i][1] if states[i][0] == "resume" else None for i in todo])
     finally:
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
+    results = [Result(command, log, status="skipped") for command, log in zip(commands, logs)]
+    for i, result in zip(todo, ran):
+        results[i] = result
     print(report(results))
     if interrupted(results):
         return 128 + signal.SIGINT
-    return 1 if any(r.status != "ok" for r in results) else 0
+    return 1 if any(r.status not in ("ok", "skipped") for r in results) else 0
 
 
 if __name__ == "__main__":

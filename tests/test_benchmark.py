@@ -1,4 +1,4 @@
-"""Tests of benchmark.py: the exact commands, real tiny sac_single runs, failures, Ctrl-C, Slurm (about 40 s).
+"""Tests of benchmark.py: the exact commands, real tiny sac_single runs, failures, Ctrl-C, --resume, Slurm (about 80 s).
 
     pytest tests/test_benchmark.py
 """
@@ -16,6 +16,7 @@ import tyro
 
 import benchmark
 import plot
+from helpers import scalars
 
 TINY = "--total-timesteps 300 --learning-starts 100 --eval-frequency 0 --batch-size 32 --hidden-dim 32 --buffer-size 1000"
 
@@ -276,3 +277,74 @@ def test_an_interrupt_during_the_runners_setup_still_stops_the_children(tmp_path
     for pid in children:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+def make_run_dir(runs, name, incomplete=False, steps=()):
+    path = runs / name
+    (path / "checkpoints").mkdir(parents=True)
+    if incomplete:
+        (path / "INCOMPLETE").write_text("")
+    for step in steps:
+        (path / "checkpoints" / f"step_{step}.pt").write_text("")
+    (path / "checkpoints" / "step_999.pt.tmp").write_text("")  # a save cut short is never resumed from
+    return str(path)
+
+
+def test_resume_skips_finished_runs_continues_interrupted_ones_from_their_newest_checkpoint_and_starts_the_rest(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    finished = make_run_dir(runs, "e__algo_a__1__100", steps=(50, 100))
+    make_run_dir(runs, "e__algo_a__2__100", incomplete=True, steps=(50,))  # an older attempt that got less far
+    newest = make_run_dir(runs, "e__algo_a__2__200", incomplete=True, steps=(50, 150, 100))
+    make_run_dir(runs, "e__algo_a__3__100", incomplete=True)  # interrupted before its first checkpoint
+    make_run_dir(runs, "e__other__4__100", steps=(50,))  # another --exp-name: not this grid's run
+    scripts = fake_scripts(tmp_path)
+    args = benchmark.Args(algos=("algo_a",), envs=("e",), seeds=(1, 2, 3, 4), scripts_dir=scripts, runs_dir=str(runs),
+                          resume=True, dry_run=True)
+    assert benchmark.main(args) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"# skipped, finished in {finished}: ")
+    assert lines[1].endswith(f"--resume {os.path.join(newest, 'checkpoints', 'step_150.pt')}")
+    assert "--resume" not in lines[2] and "--resume" not in lines[3] and len(lines) == 4
+    # the runs' own --exp-name names their directories: seed 4 under "other" finished
+    assert benchmark.resume_state(str(runs), ["x", "--exp-name", "other"], "algo_a", "e", 4) == ("skip", str(runs / "e__other__4__100"))
+    assert benchmark.resume_state(str(tmp_path / "none"), [], "algo_a", "e", 1) == ("start", None)
+
+
+def test_checkpoint_interval_reaches_every_run_and_must_be_positive(tmp_path):
+    scripts = fake_scripts(tmp_path)
+    args = benchmark.Args(algos=("algo_a", "algo_b"), envs=("e",), seeds=(1,), scripts_dir=scripts, checkpoint_interval=5000)
+    for command in benchmark.build_commands(args):
+        assert shlex.join(command).endswith("--save-model --save-buffer --save-interval 5000")
+    with pytest.raises(SystemExit, match="--checkpoint-interval must be at least 1, got 0"):
+        benchmark.build_commands(benchmark.Args(algos=("algo_a",), envs=("e",), scripts_dir=scripts, checkpoint_interval=0))
+
+
+def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_grid(tmp_path):
+    # two real sac_single runs of the toy task, one after the other; SIGTERM once the second has its first
+    # checkpoint (the first has finished by then); --resume skips the first and continues the second
+    flags = ["--algos", "sac_single", "--envs", "cooperative-bar", "--seeds", "1", "2", "--workers", "1",
+             "--checkpoint-interval", "200", "--extra=" + TINY.replace("300", "1000", 1) + " --hidden-dim 16"]
+    command = [sys.executable, os.path.join(benchmark.REPO_DIR, "benchmark.py"), *flags]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    subprocess.run(command + ["--runs-dir", str(whole)], check=True, capture_output=True, timeout=300)
+    runner = subprocess.Popen(command + ["--runs-dir", str(parts)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(3000):  # until seed 2 has a checkpoint (a liveness bound, not a speed check)
+            if any(parts.glob("cooperative-bar__sac_single__2__*/checkpoints/step_*.pt")):
+                break
+            time.sleep(0.05)
+        runner.send_signal(signal.SIGTERM)
+        out, err = runner.communicate(timeout=60)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+    assert runner.returncode == 130, err
+    assert "| ok |" in out and "| INTERRUPTED (rc=-15) |" in out  # seed 1 finished, seed 2 cut short
+    resumed = subprocess.run(command + ["--runs-dir", str(parts), "--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "| skipped (finished before) |" in resumed.stdout and "ok, resumed from step_" in resumed.stdout
+    for seed in (1, 2):
+        (a,), (b,) = whole.glob(f"cooperative-bar__sac_single__{seed}__*"), parts.glob(f"cooperative-bar__sac_single__{seed}__*")
+        assert not (b / "INCOMPLETE").exists()
+        expected = scalars(str(a))
+        assert expected["losses/qf1_loss"] and scalars(str(b)) == expected
