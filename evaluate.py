@@ -233,21 +233,28 @@ def latent_analysis(module, checkpoint, env, args, stem):
     return rows
 
 
-def coordination_plot(module, checkpoint, env, args, path):
-    policy = module.deterministic_policy(checkpoint, env, args.device)
-    trace = run_episode(policy, env, args.seed)
+def coordination_data(trace, env):
+    """Per joint-velocity arm of one episode's trace: (arm, commanded (steps, n), achieved (steps, n)) joint
+    velocities, achieved read from the observation after each step, o_i = [q (n), dq/dt (n), eef pose (7)]."""
     task, layout = env.unwrapped, env.unwrapped.layout
     commanded = [task.commanded_joint_velocities(a) for a in trace["action"]]
-    # achieved: the joint velocities observed after each step, o_i = [q (n), dq/dt (n), eef pose (7)]
     after = trace["obs"][1:] + [trace["final_obs"]]
-    arms = [i for i, c in enumerate(commanded[0]) if c is not None]
-    n_joints = max(len(commanded[0][i]) for i in arms)
-    fig, axes = plt.subplots(len(arms), n_joints, figsize=(2.4 * n_joints, 2.6 * len(arms)), squeeze=False, layout="constrained")
-    for row, i in enumerate(arms):
+    arms = []
+    for i in [i for i, c in enumerate(commanded[0]) if c is not None]:
         agent, n = layout.agents[i], len(commanded[0][i])
-        achieved = np.array([obs[agent.obs][n:2 * n] for obs in after])
-        wanted = np.array([c[i] for c in commanded])
-        for j in range(n):
+        arms.append((i, np.array([c[i] for c in commanded]), np.array([obs[agent.obs][n:2 * n] for obs in after])))
+    return arms
+
+
+def coordination_plot(module, checkpoint, env, args, path):
+    policy = module.deterministic_policy(checkpoint, env, args.device)
+    arms = coordination_data(run_episode(policy, env, args.seed), env)
+    layout = env.unwrapped.layout
+    n_joints = max(wanted.shape[1] for _, wanted, _ in arms)
+    fig, axes = plt.subplots(len(arms), n_joints, figsize=(2.4 * n_joints, 2.6 * len(arms)), squeeze=False, layout="constrained")
+    for row, (i, wanted, achieved) in enumerate(arms):
+        agent = layout.agents[i]
+        for j in range(wanted.shape[1]):
             ax = axes[row, j]
             ax.scatter(wanted[:, j], achieved[:, j], s=4, alpha=0.5)
             lim = max(np.abs(wanted[:, j]).max(), np.abs(achieved[:, j]).max(), 1e-3) * 1.1

@@ -375,6 +375,38 @@ class ReplayBuffer:
         self.pos, self.full = state["pos"], state["full"]
 
 
+# Losses, as the loop below calls them (Haarnoja et al. 2018); tests/test_losses.py checks each on known numbers.
+def soft_bellman_target(rewards, terminations, next_q1, next_q2, next_log_pi, alpha, gamma):
+    """r + gamma * (1 - terminated) * (min(Q1_i', Q2_i') - alpha_i * log pi_i(u'_i | .)), (batch, n_agents): every
+    agent's own soft Bellman backup (eq. 3) on the shared team reward, with the smaller of its twin target critics;
+    a truncated episode bootstraps."""
+    min_qf_next_target = torch.min(next_q1, next_q2) - alpha * next_log_pi
+    return rewards + (1 - terminations) * gamma * min_qf_next_target
+
+
+def critic_losses(q1, q2, target):
+    """Each agent's twin critics' mean squared errors to its own target, (n_agents,) each."""
+    return F.mse_loss(q1, target, reduction="none").mean(0), F.mse_loss(q2, target, reduction="none").mean(0)
+
+
+def policy_loss(log_pi, q1_pi, q2_pi, alpha):
+    """E[alpha_i * log pi_i(u_i | .) - min(Q1_i, Q2_i)(o_i, o_c, u_i)] (eq. 7) of every agent, (n_agents,)."""
+    return ((alpha * log_pi) - torch.min(q1_pi, q2_pi)).mean(0)
+
+
+def temperature_loss(log_alpha, log_pi, target_entropy):
+    """-alpha_i * E[log pi_i + target entropy_i] (eq. 18) of every agent, (n_agents,): descending it raises alpha_i
+    while agent i's entropy is below its target."""
+    return (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean(0)
+
+
+def polyak_update(online, target, tau):
+    """target <- tau * online + (1 - tau) * target, parameter by parameter (Polyak averaging)."""
+    with torch.no_grad():
+        for param, target_param in zip(online.parameters(), target.parameters()):
+            target_param.lerp_(param, tau)
+
+
 def evaluate(actor, env, num_episodes, seed, device, video_name=None):
     """Mean return of the mean action over `num_episodes` seeded episodes, and the success rate
     (mean of info["success"] at each episode's last step; None if the env does not report it).
@@ -677,15 +709,13 @@ def main(args: Args) -> str:
                 next_state_actions, next_state_log_pi, _ = policy.get_action(data.next_observations)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)  # (batch, n_agents)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
-                # soft value of the next state, with the smaller of the twin targets against overestimation; per agent
-                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
                 # soft Bellman backup (Haarnoja et al. 2018, eq. 3) of every agent, on the shared team reward
-                next_q_value = data.rewards + (1 - data.terminations) * args.gamma * min_qf_next_target  # (batch, n_agents)
+                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
+                                                   next_state_log_pi, alpha, args.gamma)
 
             qf1_a_values = qf1(data.observations, data.actions)  # (batch, n_agents), column i = Q_i(o_i, o_c, u_i)
             qf2_a_values = qf2(data.observations, data.actions)
-            qf1_loss = F.mse_loss(qf1_a_values, next_q_value, reduction="none").mean(0)  # (n_agents,)
-            qf2_loss = F.mse_loss(qf2_a_values, next_q_value, reduction="none").mean(0)
+            qf1_loss, qf2_loss = critic_losses(qf1_a_values, qf2_a_values, next_q_value)  # (n_agents,) each
             qf_loss = qf1_loss + qf2_loss
 
             # optimize the model
@@ -701,9 +731,8 @@ def main(args: Args) -> str:
                     pi, log_pi, _ = policy.get_action(data.observations)
                     qf1_pi = qf1(data.observations, pi)  # column i depends on pi_i's u_i only
                     qf2_pi = qf2(data.observations, pi)
-                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
                     # policy loss of agent i: E[alpha_i * log pi_i(u_i|o_i,o_c) - Q_i(o_i, o_c, u_i)] (Haarnoja et al. 2018, eq. 7)
-                    actor_loss = ((alpha * log_pi) - min_qf_pi).mean(0)  # (n_agents,)
+                    actor_loss = policy_loss(log_pi, qf1_pi, qf2_pi, alpha)
 
                     actor_optimizer.zero_grad()
                     actor_loss.sum().backward()
@@ -712,7 +741,7 @@ def main(args: Args) -> str:
                     if args.autotune:
                         # temperature loss (Haarnoja et al. 2018, eq. 18), one per agent
                         # on the actor step's log_pi (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
-                        alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean(0)  # (n_agents,)
+                        alpha_loss = temperature_loss(log_alpha, log_pi, target_entropy)  # (n_agents,)
 
                         a_optimizer.zero_grad()
                         alpha_loss.sum().backward()
@@ -723,11 +752,8 @@ def main(args: Args) -> str:
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if update_step % args.target_network_frequency == 0:
-                with torch.no_grad():
-                    for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                        target_param.lerp_(param, args.tau)
-                    for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
-                        target_param.lerp_(param, args.tau)
+                polyak_update(qf1, qf1_target, args.tau)
+                polyak_update(qf2, qf2_target, args.tau)
 
             if update_step % 100 == 0:  # .item() waits for the device: only here; all means over the agents
                 writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), step)

@@ -367,6 +367,38 @@ class ReplayBuffer:
         self.pos, self.full = state["pos"], state["full"]
 
 
+# Losses, as the loop below calls them (Haarnoja et al. 2018); tests/test_losses.py checks each on known numbers.
+def soft_bellman_target(rewards, terminations, next_q1, next_q2, next_log_pi, alpha, gamma):
+    """r + gamma * (1 - terminated) * (min(Q1', Q2') - sum_i alpha_i * log pi_i(u'_i | .)), (batch,): the soft Bellman
+    backup (eq. 3) of the central critic, with every agent's entropy at its own temperature (next_log_pi: (batch, n))
+    and the smaller of the twin target critics against overestimation; a truncated episode bootstraps."""
+    min_qf_next_target = torch.min(next_q1, next_q2) - (alpha * next_log_pi).sum(1, keepdim=True)
+    return rewards.flatten() + (1 - terminations.flatten()) * gamma * min_qf_next_target.view(-1)
+
+
+def critic_losses(q1, q2, target):
+    """Each twin critic's mean squared error to the soft Bellman target."""
+    return F.mse_loss(q1, target), F.mse_loss(q2, target)
+
+
+def policy_loss(log_pi, q1_pi, q2_pi, alpha):
+    """E[sum_i alpha_i * log pi_i(u_i | .) - min(Q1, Q2)(o, u)] (eq. 7), at u ~ pi(. | o) reparameterised."""
+    return ((alpha * log_pi).sum(1, keepdim=True) - torch.min(q1_pi, q2_pi)).mean()
+
+
+def temperature_loss(log_alpha, log_pi, target_entropy):
+    """sum_i -alpha_i * E[log pi_i + target entropy_i] (eq. 18, one per policy): descending it raises alpha_i while
+    policy i's entropy is below its target."""
+    return (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean(0).sum()
+
+
+def polyak_update(online, target, tau):
+    """target <- tau * online + (1 - tau) * target, parameter by parameter (Polyak averaging)."""
+    with torch.no_grad():
+        for param, target_param in zip(online.parameters(), target.parameters()):
+            target_param.lerp_(param, tau)
+
+
 def buffer_rows(rb, n, newest):
     """Indices of the buffer's `n` newest (or oldest) rows, oldest first."""
     n = min(n, rb.size)
@@ -699,16 +731,13 @@ def main(args: Args) -> str:
                 next_state_actions, next_state_log_pi, _ = policy.get_action(data.next_observations)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
-                # soft value of the next state, with the smaller of the twin targets against overestimation:
-                # the entropy of every agent's policy, each with its temperature
-                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - (alpha * next_state_log_pi).sum(1, keepdim=True)
-                # soft Bellman backup (Haarnoja et al. 2018, eq. 3)
-                next_q_value = data.rewards.flatten() + (1 - data.terminations.flatten()) * args.gamma * min_qf_next_target.view(-1)
+                # soft Bellman backup (Haarnoja et al. 2018, eq. 3): every agent's entropy, each with its temperature
+                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
+                                                   next_state_log_pi, alpha, args.gamma)
 
             qf1_a_values = qf1(data.observations, data.actions).view(-1)
             qf2_a_values = qf2(data.observations, data.actions).view(-1)
-            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+            qf1_loss, qf2_loss = critic_losses(qf1_a_values, qf2_a_values, next_q_value)
             qf_loss = qf1_loss + qf2_loss
 
             # optimize the model
@@ -726,9 +755,8 @@ def main(args: Args) -> str:
                     pi, log_pi, _ = policy.get_action(data.observations)
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
-                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
                     # policy loss: E[sum_i alpha_i * log pi_i(u_i|o_i,o_c) - Q(o, u)] (Haarnoja et al. 2018, eq. 7)
-                    actor_loss = ((alpha * log_pi).sum(1, keepdim=True) - min_qf_pi).mean()
+                    actor_loss = policy_loss(log_pi, qf1_pi, qf2_pi, alpha)
 
                     actor_optimizer.zero_grad()
                     actor_loss.backward()
@@ -737,7 +765,7 @@ def main(args: Args) -> str:
                     if args.autotune:
                         # temperature loss (Haarnoja et al. 2018, eq. 18), one per agent
                         # on the actor step's log_pi (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
-                        alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean(0).sum()
+                        alpha_loss = temperature_loss(log_alpha, log_pi, target_entropy)
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
@@ -748,11 +776,8 @@ def main(args: Args) -> str:
 
             # update the target networks: Polyak averaging, target <- tau * online + (1 - tau) * target
             if update_step % args.target_network_frequency == 0:
-                with torch.no_grad():
-                    for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                        target_param.lerp_(param, args.tau)
-                    for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
-                        target_param.lerp_(param, args.tau)
+                polyak_update(qf1, qf1_target, args.tau)
+                polyak_update(qf2, qf2_target, args.tau)
 
             if update_step % 100 == 0:  # .item() waits for the device: only here
                 writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), step)

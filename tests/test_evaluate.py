@@ -6,6 +6,7 @@ import os
 import cv2
 import numpy as np
 import pytest
+import torch
 
 import clas_sac
 import evaluate
@@ -101,3 +102,76 @@ def test_a_file_that_is_no_checkpoint_is_refused(tmp_path):
     path.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read checkpoint"):
         run(tmp_path, [str(path)], sweep=True)
+
+
+def recorded_episodes(monkeypatch):
+    """Every episode evaluate.py runs, in order, as run_episode returns it."""
+    traces, original = [], evaluate.run_episode
+
+    def run_episode(*args, **kwargs):
+        traces.append(original(*args, **kwargs))
+        return traces[-1]
+
+    monkeypatch.setattr(evaluate, "run_episode", run_episode)
+    return traces
+
+
+def test_a_forced_sweep_row_plays_a_different_episode_from_the_unforced_one(tmp_path, checkpoints, monkeypatch):
+    traces = recorded_episodes(monkeypatch)
+    rows = run(tmp_path, checkpoints[:1], sweep=True, force_ranges=("none", "300,350"), episodes=1)["sweep"]
+    assert [r["force_range"] for r in rows] == ["none", "[300, 350]"]
+    unforced, forced = traces  # same checkpoint, same seed: only the force on the pot differs
+    np.testing.assert_array_equal(unforced["obs"][0], forced["obs"][0])
+    assert not np.allclose(unforced["final_obs"], forced["final_obs"], atol=1e-3)
+
+
+def test_masking_zeroes_the_shared_latent_and_changes_the_actions(tmp_path, checkpoints, monkeypatch):
+    traces = recorded_episodes(monkeypatch)
+    run(tmp_path, checkpoints[1:], mask=True, episodes=1)
+    learned, zeroed = traces
+    shared = clas_sac.LatentLayout(evaluate.make_env(TASK).unwrapped.layout, "partial").shared_latent.numpy()
+    assert np.all(np.array(zeroed["latent"])[:, shared] == 0) and np.any(np.array(learned["latent"])[:, shared] != 0)
+    assert not np.allclose(learned["action"][0], zeroed["action"][0])
+
+
+def test_coordination_data_pairs_each_command_with_the_simulators_joint_velocities(checkpoints, monkeypatch):
+    module, checkpoint = evaluate.load(checkpoints[0])
+    env = evaluate.make_env(TASK, max_episode_steps=15)
+    task, recorded, original = env.unwrapped, [], env.unwrapped.step
+
+    def step(action):  # the joint velocities MuJoCo holds after each step, read independently of the observation
+        out = original(action)
+        recorded.append([task.sim_env.sim.data.qvel[robot._ref_joint_vel_indexes].copy() for robot in task.sim_env.robots])
+        return out
+
+    monkeypatch.setattr(task, "step", step)
+    trace = evaluate.run_episode(module.deterministic_policy(checkpoint, env), env, seed=3)
+    arms = evaluate.coordination_data(trace, env)
+    assert [i for i, _, _ in arms] == [0, 1] and len(recorded) == 15
+    for i, commanded, achieved in arms:
+        np.testing.assert_allclose(achieved, np.array([r[i] for r in recorded]), rtol=0, atol=1e-6)
+        expected = [task.commanded_joint_velocities(a)[i] for a in trace["action"]]
+        np.testing.assert_array_equal(commanded, np.array(expected))
+
+
+@pytest.mark.parametrize("script", ["sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac"])
+def test_every_scripts_deterministic_policy_draws_no_noise(tmp_path, script):
+    import importlib
+
+    module = importlib.import_module(script)
+    fields = module.Args.__dataclass_fields__
+    args = dict(env="cooperative-bar", total_timesteps=60, batch_size=16, hidden_dim=16, eval_frequency=0, save_model=True,
+                runs_dir=str(tmp_path))
+    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 30
+    if "model_hidden_dim" in fields:
+        args["model_hidden_dim"] = 16
+    run_dir = module.main(module.Args(**args))
+    _, checkpoint = evaluate.load(os.path.join(run_dir, "checkpoints", "step_60.pt"))
+    env = evaluate.make_env("cooperative-bar")
+    obs, _ = env.reset(seed=0)
+    policy = module.deterministic_policy(checkpoint, env)
+    state = torch.get_rng_state()
+    first, second = policy(obs)[0], policy(obs)[0]
+    np.testing.assert_array_equal(first, second)  # the mean action: the same every call
+    assert torch.equal(torch.get_rng_state(), state)  # and no draw from torch's random stream
+    assert env.action_space.contains(np.asarray(first, dtype=np.float32))

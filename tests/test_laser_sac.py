@@ -361,3 +361,18 @@ def test_the_actor_optimizer_holds_the_decoder_only_when_the_actor_trains_it(tmp
     (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
     assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())  # the actor's steps ran
     assert all(p.requires_grad for p in model.decoder.parameters())  # unfrozen again after the actor step
+
+
+def test_the_dynamics_term_trains_the_dynamics_model_in_the_loop(tmp_path, monkeypatch):
+    initial, original = [], laser_sac.LatentActionModel
+
+    def build(*args, **kwargs):  # the script's own model, its dynamics weights kept as built
+        model = original(*args, **kwargs)
+        initial.append({k: v.clone() for k, v in model.state_dict().items() if k.startswith("dynamics.")})
+        return model
+
+    monkeypatch.setattr(laser_sac, "LatentActionModel", build)
+    run_dir = laser_sac.main(tiny_args(tmp_path, dynamics_weight=1.0, save_model=True))
+    trained = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")["model"]
+    (weights,) = initial
+    assert weights and all(not torch.equal(trained[k], v) for k, v in weights.items())  # only the dynamics term moves them

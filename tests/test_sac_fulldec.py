@@ -12,7 +12,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 import envs
 import sac_fulldec
@@ -67,21 +66,20 @@ class Learners:
         return [self.policy.actors[i], self.qf1.qfs[i], self.qf2.qfs[i]]
 
     def update(self, data, alpha, agent=None):
-        """One critic step and one actor step with the script's losses: (n_agents,) vectors, their sum
-        minimized; with `agent`, only that agent's terms."""
+        """One critic step and one actor step with the script's own loss functions, as its loop calls them:
+        (n_agents,) vectors, their sum minimized; with `agent`, only that agent's terms."""
         obs, actions, next_obs, rewards = data
         pick = (lambda losses: losses.sum()) if agent is None else (lambda losses: losses[agent])
         with torch.no_grad():
             next_actions, next_log_pi, _ = self.policy.get_action(next_obs)
-            min_next = torch.min(self.qf1_target(next_obs, next_actions), self.qf2_target(next_obs, next_actions)) - alpha * next_log_pi
-            next_q = rewards + 0.99 * min_next
-        qf_loss = F.mse_loss(self.qf1(obs, actions), next_q, reduction="none").mean(0)
-        qf_loss = qf_loss + F.mse_loss(self.qf2(obs, actions), next_q, reduction="none").mean(0)
+            next_q = sac_fulldec.soft_bellman_target(rewards, torch.zeros_like(rewards), self.qf1_target(next_obs, next_actions),
+                                                     self.qf2_target(next_obs, next_actions), next_log_pi, alpha, 0.99)
+        qf1_loss, qf2_loss = sac_fulldec.critic_losses(self.qf1(obs, actions), self.qf2(obs, actions), next_q)
         self.q_optimizer.zero_grad()
-        pick(qf_loss).backward()
+        pick(qf1_loss + qf2_loss).backward()
         self.q_optimizer.step()
         pi, log_pi, _ = self.policy.get_action(obs)
-        actor_loss = (alpha * log_pi - torch.min(self.qf1(obs, pi), self.qf2(obs, pi))).mean(0)
+        actor_loss = sac_fulldec.policy_loss(log_pi, self.qf1(obs, pi), self.qf2(obs, pi), alpha)
         self.actor_optimizer.zero_grad()
         pick(actor_loss).backward()
         self.actor_optimizer.step()

@@ -253,13 +253,6 @@ def test_capture_video_without_rendering_warns_and_trains(tmp_path):
     assert not os.path.exists(os.path.join(run_dir, "videos"))
 
 
-def test_capture_video_records_one_video_per_evaluation(tmp_path):
-    pytest.importorskip("moviepy", reason="RecordVideo needs moviepy")
-    pytest.importorskip("pygame", reason="Pendulum-v1 renders with pygame")
-    run_dir = sac_single.main(tiny_args(tmp_path, total_timesteps=400, eval_frequency=200, capture_video=True))
-    assert sorted(os.listdir(os.path.join(run_dir, "videos"))) == ["eval-step-200.mp4", "eval-step-400.mp4"]
-
-
 def write(path, payload):
     if isinstance(payload, bytes):
         path.write_bytes(payload)
@@ -328,10 +321,11 @@ def test_pendulum_learns(tmp_path):
     assert final_return > -250
 
 
-def test_capture_video_on_a_project_task(tmp_path):
-    pytest.importorskip("moviepy", reason="RecordVideo needs moviepy")
+def test_capture_video_records_one_video_per_evaluation(tmp_path):
+    # a project task: robosuite renders offscreen through EGL (Pendulum-v1 would need pygame, not installed)
     args = tiny_args(tmp_path, env="dual-arm-lift", total_timesteps=40, learning_starts=20, batch_size=16,
-                     max_episode_steps=20, eval_frequency=40, eval_episodes=1, capture_video=True)
-    run_dir = sac_single.main(args)  # robosuite renders offscreen through EGL
-    assert os.listdir(os.path.join(run_dir, "videos")) == ["eval-step-40.mp4"]
-    assert os.path.getsize(os.path.join(run_dir, "videos", "eval-step-40.mp4")) > 1000
+                     max_episode_steps=20, eval_frequency=20, eval_episodes=1, capture_video=True)
+    run_dir = sac_single.main(args)
+    videos = os.path.join(run_dir, "videos")
+    assert sorted(os.listdir(videos)) == ["eval-step-20.mp4", "eval-step-40.mp4"]
+    assert all(os.path.getsize(os.path.join(videos, name)) > 1000 for name in os.listdir(videos))
