@@ -353,32 +353,3 @@ def test_the_prior_regularizer_alone_pulls_saturated_latent_policies_back_onto_t
     mean, log_std = policy.gaussians(obs)
     torch.testing.assert_close(mean.mean().item(), 0.5, atol=0.05, rtol=0)
     torch.testing.assert_close(log_std.exp().mean().item(), 0.3, atol=0.03, rtol=0)
-
-
-@pytest.mark.parametrize("actor_trains_decoders", [True, False])
-def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(tmp_path, monkeypatch, actor_trains_decoders):
-    made = {"optimizers": [], "policies": [], "models": []}
-
-    class Recorded:  # the script's own classes, each instance kept
-        def __init__(self, key, cls):
-            self.key, self.cls = key, cls
-
-        def __call__(self, *args, **kwargs):
-            made[self.key].append(self.cls(*args, **kwargs))
-            return made[self.key][-1]
-
-    monkeypatch.setattr(clas_sac.optim, "Adam", Recorded("optimizers", torch.optim.Adam))
-    monkeypatch.setattr(clas_sac, "Policy", Recorded("policies", clas_sac.Policy))
-    monkeypatch.setattr(clas_sac, "LatentActionModel", Recorded("models", clas_sac.LatentActionModel))
-    clas_sac.main(tiny_args(tmp_path, actor_trains_decoders=actor_trains_decoders))
-    (policy,), (model,) = made["policies"], made["models"]
-    held = [{id(p) for group in o.param_groups for p in group["params"]} for o in made["optimizers"]]
-    policy_ids, decoder_ids = {id(p) for p in policy.parameters()}, {id(p) for p in model.decoders.parameters()}
-    (actor,) = [h for h in held if policy_ids & h]
-    assert actor == policy_ids | (decoder_ids if actor_trains_decoders else set())
-    (elbo,) = [h for h in held if decoder_ids <= h and h != actor]  # the model optimizer trains them in both cases
-    assert elbo == {id(p) for p in model.parameters()}
-    # the actor's steps ran (its Adam state counts them)
-    (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
-    assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())
-    assert all(p.requires_grad for p in model.decoders.parameters())  # unfrozen again after the actor step

@@ -335,34 +335,6 @@ def test_prior_kl_is_the_policys_kl_to_the_prior_and_pulls_a_saturated_policy_ba
     assert start > 20.0 and loss.item() < 0.2, (start, loss.item())  # the prior varies with o: close, not exact
 
 
-@pytest.mark.parametrize("actor_trains_decoders", [True, False])
-def test_the_actor_optimizer_holds_the_decoder_only_when_the_actor_trains_it(tmp_path, monkeypatch, actor_trains_decoders):
-    made = {"optimizers": [], "policies": [], "models": []}
-
-    class Recorded:  # the script's own classes, each instance kept
-        def __init__(self, key, cls):
-            self.key, self.cls = key, cls
-
-        def __call__(self, *args, **kwargs):
-            made[self.key].append(self.cls(*args, **kwargs))
-            return made[self.key][-1]
-
-    monkeypatch.setattr(laser_sac.optim, "Adam", Recorded("optimizers", torch.optim.Adam))
-    monkeypatch.setattr(laser_sac, "Actor", Recorded("policies", laser_sac.Actor))
-    monkeypatch.setattr(laser_sac, "LatentActionModel", Recorded("models", laser_sac.LatentActionModel))
-    laser_sac.main(tiny_args(tmp_path, actor_trains_decoders=actor_trains_decoders))
-    (policy,), (model,) = made["policies"], made["models"]
-    held = [{id(p) for group in o.param_groups for p in group["params"]} for o in made["optimizers"]]
-    policy_ids, decoder_ids = {id(p) for p in policy.parameters()}, {id(p) for p in model.decoder.parameters()}
-    (actor,) = [h for h in held if policy_ids & h]
-    assert actor == policy_ids | (decoder_ids if actor_trains_decoders else set())
-    (elbo,) = [h for h in held if decoder_ids <= h and h != actor]  # the model optimizer trains it in both cases
-    assert elbo == {id(p) for p in model.parameters()}
-    (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
-    assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())  # the actor's steps ran
-    assert all(p.requires_grad for p in model.decoder.parameters())  # unfrozen again after the actor step
-
-
 def test_the_dynamics_term_trains_the_dynamics_model_in_the_loop(tmp_path, monkeypatch):
     initial, original = [], laser_sac.LatentActionModel
 

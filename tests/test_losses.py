@@ -2,8 +2,10 @@
 
 Three shapes of the same SAC: one policy and critic (sac_single, laser_sac); one central critic and
 one log-probability and temperature per policy (sac_sharedq, clas_sac); one critic per agent
-(sac_fulldec, whose losses are one per agent). Then the terminations those losses see: a task that
-ends some episodes by termination and others by time limit stores exactly the terminations.
+(sac_fulldec, whose losses are one per agent). Then the terminations those losses see (a task that
+ends some episodes by termination and others by time limit stores exactly the terminations), and
+which parameters LASER's and CLAS's actor optimizer holds (the decoders only with
+--actor-trains-decoders).
 """
 
 import importlib
@@ -165,3 +167,36 @@ def test_the_buffer_stores_terminations_and_never_time_limits(tmp_path, monkeypa
     expected = np.zeros(85)
     expected[[6, 23, 40, 57, 74]] = 1
     np.testing.assert_array_equal(buffer["terminations"].numpy().ravel(), expected)
+
+
+@pytest.mark.parametrize("actor_trains_decoders", [True, False])
+@pytest.mark.parametrize("script, policy_class, decoders", [("laser_sac", "Actor", "decoder"), ("clas_sac", "Policy", "decoders")])
+def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(tmp_path, monkeypatch, script, policy_class,
+                                                                                 decoders, actor_trains_decoders):
+    module = importlib.import_module(script)
+    made = {"optimizers": [], "policies": [], "models": []}
+
+    class Recorded:  # the script's own classes, each instance kept
+        def __init__(self, key, cls):
+            self.key, self.cls = key, cls
+
+        def __call__(self, *args, **kwargs):
+            made[self.key].append(self.cls(*args, **kwargs))
+            return made[self.key][-1]
+
+    monkeypatch.setattr(module.optim, "Adam", Recorded("optimizers", torch.optim.Adam))
+    monkeypatch.setattr(module, policy_class, Recorded("policies", getattr(module, policy_class)))
+    monkeypatch.setattr(module, "LatentActionModel", Recorded("models", module.LatentActionModel))
+    module.main(module.Args(env="dual-arm-lift", seed=1, total_timesteps=120, warmup_steps=60, batch_size=16, hidden_dim=32,
+                            model_hidden_dim=32, buffer_size=10_000, max_episode_steps=30, eval_frequency=0,
+                            runs_dir=str(tmp_path), actor_trains_decoders=actor_trains_decoders))
+    (policy,), (model,) = made["policies"], made["models"]
+    held = [{id(p) for group in o.param_groups for p in group["params"]} for o in made["optimizers"]]
+    policy_ids, decoder_ids = {id(p) for p in policy.parameters()}, {id(p) for p in getattr(model, decoders).parameters()}
+    (actor,) = [h for h in held if policy_ids & h]
+    assert actor == policy_ids | (decoder_ids if actor_trains_decoders else set())
+    (elbo,) = [h for h in held if decoder_ids <= h and h != actor]  # the model optimizer trains them in both cases
+    assert elbo == {id(p) for p in model.parameters()}
+    (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
+    assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())  # the actor's steps ran
+    assert all(p.requires_grad for p in getattr(model, decoders).parameters())  # unfrozen again after the actor step
