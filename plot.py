@@ -106,6 +106,8 @@ class Args:
     """the window of --at-steps, in environment steps (0: the value logged at T itself)"""
     max_step: int | None = None
     """draw steps up to this one only, the reference's included (None: all)"""
+    hline: tuple[str, ...] = ()
+    """horizontal lines in every panel, each LABEL=VALUE, e.g. "uniform random actions=195.6" (a baseline's return)"""
 
 
 @dataclass
@@ -403,10 +405,26 @@ def atomic_write(path, write):
         raise
 
 
+def parse_hlines(texts):
+    """[(label, value)] from LABEL=VALUE strings; SystemExit naming a bad one."""
+    lines = []
+    for text in texts:
+        label, sep, value = text.rpartition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+        if not sep or not label or number is None:
+            raise SystemExit(f"plot.py: bad --hline {text!r}: expected LABEL=VALUE, e.g. \"uniform random actions=195.6\"")
+        lines.append((label, number))
+    return lines
+
+
 def plot(curves, key, out, spread="std", reference=None, reference_label="reference", reference_task=None, per_seed=False,
-         max_step=None):
+         max_step=None, hlines=()):
     """Draw one panel per task (side by side), one line per algorithm; write `{out}.png` and `{out}.pdf`.
     `reference`: {seed: (steps, values)}, drawn as its mean over seeds with a min-max band.
+    `hlines`: [(label, value)], horizontal lines in every panel.
 
     Returns the figure (still open, for inspection; close it with plt.close).
     """
@@ -441,6 +459,8 @@ def plot(curves, key, out, spread="std", reference=None, reference_label="refere
                 ax.plot(steps, values.mean(axis=0), color="0.3", linestyle="--",
                         label=f"{reference_label} ({len(reference)} seeds, min-max)")
                 ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color="0.5", alpha=0.2, linewidth=0)
+        for k, (label, value) in enumerate(hlines):
+            ax.axhline(value, color=f"{0.2 + 0.25 * (k % 3):.2f}", linestyle=":", linewidth=1, label=label)
         ax.set_title(task, fontsize="medium")
         ax.set_xlabel("environment steps")
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 250k, 1M: full step counts collide
@@ -486,10 +506,11 @@ def main(args):
     if not curves:
         raise SystemExit(f"plot.py: nothing to plot for {args.key!r}")
 
+    hlines = parse_hlines(args.hline)
     out = args.out or os.path.join(args.runs_dir, "rewards")
     reference = load_reference(args.reference, args.reference_columns) if args.reference else None
     plt.close(plot(curves, args.key, out, args.spread, reference, args.reference_label, args.reference_task, args.per_seed,
-                   args.max_step))
+                   args.max_step, hlines))
     if args.at_steps:
         table = at_steps_table(curves, runs, reference, args.at_steps, args.window, args.reference_label)
         atomic_write(f"{out}_at_steps.md", lambda f: f.write(table.encode()))

@@ -252,6 +252,25 @@ def test_reference_overlay_and_per_seed_lines(grid_dir, tmp_path):
         plt.close(fig)
 
 
+def test_hlines_are_drawn_in_every_panel_at_their_values_and_bad_ones_are_refused(grid_dir, tmp_path):
+    runs, _ = plot.load_runs(grid_dir, "eval/episodic_return")
+    curves, _ = plot.aggregate(runs)
+    hlines = plot.parse_hlines(["uniform random actions=195.6", "zero action=-2.5e1"])
+    assert hlines == [("uniform random actions", 195.6), ("zero action", -25.0)]
+    fig = plot.plot(curves, "eval/episodic_return", str(tmp_path / "fig"), hlines=hlines)
+    try:
+        assert len(fig.axes) == len({task for task, _ in curves}) > 1
+        for ax in fig.axes:
+            drawn = {line.get_label(): line.get_ydata() for line in ax.get_lines()}
+            np.testing.assert_allclose(drawn["uniform random actions"], [195.6, 195.6])
+            np.testing.assert_allclose(drawn["zero action"], [-25.0, -25.0])
+    finally:
+        plt.close(fig)
+    for bad in ("195.6", "random=", "=1", "random=high"):
+        with pytest.raises(SystemExit, match=f"bad --hline '{bad}': expected LABEL=VALUE"):
+            plot.parse_hlines([bad])
+
+
 def test_at_steps_table_is_each_seeds_window_mean_and_the_mean_over_seeds(tmp_path):
     for seed, values in ((1, [1.0, 2.0, 3.0, 4.0]), (2, [5.0, 6.0, 7.0, 9.0])):
         write_run(str(tmp_path), f"peg__sac_single__{seed}__1700000000",
