@@ -1,7 +1,55 @@
-"""What the algorithm scripts' tests share: reading a run's TensorBoard scalars back."""
+"""What the tests share: reading a run's TensorBoard scalars back, a stub multi-agent env, test files."""
 
+import types
+
+import gymnasium as gym
 import numpy as np
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import envs
+
+# a made-up three-agent layout with unequal parts: o_1 = obs[0:5], o_2 = obs[5:9], o_3 = obs[9:15],
+# o_c = obs[15:18]; u_1 = act[0:3], u_2 = act[3:5], u_3 = act[5:9]
+THREE_AGENTS = envs.Layout(
+    (envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 9), slice(3, 5)), envs.Agent("C", slice(9, 15), slice(5, 9))),
+    slice(15, 18),
+)
+
+
+def stub_env(layout=THREE_AGENTS):
+    """What the multi-agent modules read from a task: its layout and its spaces (no simulator)."""
+    obs_dim, act_dim = layout.shared_obs.stop, layout.agents[-1].act.stop
+    env = types.SimpleNamespace(
+        layout=layout, observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+    )
+    env.unwrapped = env
+    return env
+
+
+def tiny_args(module, tmp_path, **overrides):
+    """Args of a script for a run of four 30-step dual-arm-lift episodes with small networks; updates (SAC, or SAC
+    after the latent model's warm-up) after 60 steps."""
+    fields = dict(
+        env="dual-arm-lift", seed=1, total_timesteps=120, batch_size=16, hidden_dim=32, buffer_size=10_000,
+        max_episode_steps=30, eval_frequency=0, eval_episodes=1, runs_dir=str(tmp_path / "runs"),
+    )
+    if "warmup_steps" in module.Args.__dataclass_fields__:
+        fields.update(warmup_steps=60, model_hidden_dim=32)
+    else:
+        fields.update(learning_starts=60)
+    fields.update(overrides)
+    return module.Args(**fields)
+
+
+def write(path, payload):
+    """A file for the bad-input tests: raw bytes, or a torch-saved payload (e.g. another algorithm's checkpoint)."""
+    if isinstance(payload, bytes):
+        path.write_bytes(payload)
+    else:
+        torch.save(payload, path)
+    return str(path)
 
 
 def scalars(run_dir, without=("charts/SPS",)):

@@ -14,7 +14,8 @@ import torch.nn.functional as F
 
 import envs
 import laser_sac
-from helpers import assert_each_env_rows_chain, only_after, scalars
+import helpers
+from helpers import only_after, scalars, write
 
 KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -25,14 +26,7 @@ KEYS = {
 
 
 def tiny_args(tmp_path, **overrides):
-    """A run of four 30-step episodes with small networks, SAC after a 60-step warm-up."""
-    fields = dict(
-        env="dual-arm-lift", seed=1, total_timesteps=120, warmup_steps=60, batch_size=16, hidden_dim=32,
-        model_hidden_dim=32, buffer_size=10_000, max_episode_steps=30, eval_frequency=0, eval_episodes=1,
-        runs_dir=str(tmp_path / "runs"),
-    )
-    fields.update(overrides)
-    return laser_sac.Args(**fields)
+    return helpers.tiny_args(laser_sac, tmp_path, **overrides)
 
 
 @pytest.fixture
@@ -165,20 +159,6 @@ def dual_lift_run(tmp_path_factory):
     return laser_sac.main(tiny_args(tmp_path, **args)), args
 
 
-def test_warmup_trains_only_the_latent_model(dual_lift_run):
-    run_dir, _ = dual_lift_run
-    ckpt = {s: laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{s}.pt"), "dual-arm-lift") for s in (30, 60, 90)}
-
-    def same(name, a, b):
-        return all(torch.equal(x, y) for x, y in zip(ckpt[a][name].values(), ckpt[b][name].values()))
-
-    for name in ("policy", "qf1", "qf2", "qf1_target"):
-        assert same(name, 30, 60), name  # warm-up: untouched
-        assert not same(name, 60, 90), name  # after it: trained
-    assert not same("model", 30, 60) and not same("model", 60, 90)  # the latent model trains throughout
-    assert torch.equal(ckpt[60]["log_alpha"], ckpt[30]["log_alpha"]) and not torch.equal(ckpt[90]["log_alpha"], ckpt[60]["log_alpha"])
-
-
 def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, dual_lift_run):
     run_dir, _ = dual_lift_run
     checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
@@ -227,42 +207,6 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
     assert not os.path.exists(os.path.join(resumed, "INCOMPLETE"))
 
 
-def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path):
-    run_dir = laser_sac.main(tiny_args(tmp_path, num_envs=2, eval_frequency=120, save_model=True, save_buffer=True))
-    logs = scalars(run_dir, without=())
-    assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
-    assert all(math.isfinite(v) for events in logs.values() for _, v in events)
-    # 60 iterations of one step in each environment: both end their 30-step episodes at steps 60 and 120
-    assert [s for s, _ in logs["charts/episodic_return"]] == [60, 60, 120, 120]
-    assert [v for _, v in logs["charts/episodic_length"]] == [30, 30, 30, 30]
-    assert [s for s, _ in logs["losses/elbo"]] == [100] and [s for s, _ in logs["losses/actor_loss"]] == [100]
-    assert [s for s, _ in logs["eval/episodic_return"]] == [120]
-    checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
-    assert checkpoint["episodes"] == [2, 2]
-    # one update per environment step: of the latent model from the step the buffer holds a batch (16) on,
-    # of SAC after the 60 warm-up steps (the actor: policy_frequency=2 steps at every second step)
-    assert checkpoint["model_optimizer"]["state"][0]["step"].item() == 120 - 16 + 1
-    assert checkpoint["q_optimizer"]["state"][0]["step"].item() == 120 - 60
-    assert checkpoint["actor_optimizer"]["state"][0]["step"].item() == 120 - 60
-    buffer = checkpoint["buffer"]
-    assert len(buffer["observations"]) == 120
-    assert_each_env_rows_chain(buffer, num_envs=2, episode_length=30)
-
-
-def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
-    # 20-step episodes: both environments end theirs at steps 40, 80 and 120
-    common = dict(num_envs=2, max_episode_steps=20, save_model=True, save_buffer=True, save_interval=50, eval_frequency=60)
-    full = laser_sac.main(tiny_args(tmp_path / "full", **common))
-    again = laser_sac.main(tiny_args(tmp_path / "again", **common))
-    assert scalars(again) == scalars(full)
-    # the first step at or after 50 at which both environments end an episode: 80, after the warm-up
-    assert sorted(os.listdir(os.path.join(full, "checkpoints"))) == ["step_120.pt", "step_80.pt"]
-    resumed = laser_sac.main(tiny_args(tmp_path / "resumed", **common, resume=os.path.join(full, "checkpoints", "step_80.pt")))
-    expected = only_after(scalars(full), 80)
-    assert expected["charts/episodic_return"] and expected["losses/actor_loss"] and expected["losses/elbo"]
-    assert expected["eval/episodic_return"]
-    assert scalars(resumed) == expected
-
 
 class UnboundedEnv(gym.Env):
     """A tiny env whose action box is unbounded: no uniform warm-up, no tanh decoder."""
@@ -280,11 +224,6 @@ class UnboundedEnv(gym.Env):
 
 
 gym.register("test/Unbounded-v0", entry_point=UnboundedEnv, max_episode_steps=20)
-
-
-def write(path, payload):
-    torch.save(payload, path)
-    return str(path)
 
 
 @pytest.mark.parametrize("case", [

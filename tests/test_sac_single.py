@@ -14,7 +14,7 @@ import torch
 
 import envs
 import sac_single
-from helpers import assert_each_env_rows_chain, only_after, scalars
+from helpers import assert_each_env_rows_chain, only_after, scalars, write
 
 TRAIN_KEYS = {
     "charts/episodic_return", "charts/episodic_length", "charts/SPS",
@@ -251,14 +251,6 @@ def test_capture_video_without_rendering_warns_and_trains(tmp_path):
         run_dir = sac_single.main(args)
     assert [s for s, _ in scalars(run_dir)["eval/episodic_return"]] == [100, 200]
     assert not os.path.exists(os.path.join(run_dir, "videos"))
-
-
-def write(path, payload):
-    if isinstance(payload, bytes):
-        path.write_bytes(payload)
-    else:
-        torch.save(payload, path)
-    return str(path)
 
 
 @pytest.mark.parametrize("case", [
