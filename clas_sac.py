@@ -156,12 +156,12 @@ class Args:
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
     decoder_std: float | None = 0.1
     """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
-    latent_regularizer: Literal["entropy", "prior"] = "entropy"
-    """what the temperature weighs in the latent policies' loss: "entropy", log pi (the paper: SAC's own bonus), or "prior", KL(pi_k(. | o_k) || p_k(. | o_k)) in closed form, the KL to the latent model's prior (SPiRL; README)"""
+    latent_regularizer: Literal["entropy", "prior"] = "prior"
+    """what the temperature weighs in the latent policies' loss: "prior", KL(pi_k(. | o_k) || p_k(. | o_k)) in closed form, the KL to the latent model's prior (SPiRL), or "entropy", log pi, SAC's own bonus (the paper's; it does not learn the toy task: README)"""
     target_kl: float = 0.5
     """with --latent-regularizer prior: the temperature's target for KL(pi_k || p_k), nats per latent dimension"""
-    actor_trains_decoders: bool = True
-    """whether the actor loss also trains the decoders, through the decoded action (the paper: "the policy updates also affect the decoder"); off, the ELBO alone trains them"""
+    actor_trains_decoders: bool = False
+    """whether the actor loss also trains the decoders, through the decoded action (the paper's: "the policy updates also affect the decoder"; on dual-arm-peg-in-hole it wiped out the latent model, README); off, the ELBO alone trains them"""
     mask_shared_latent: bool = False
     """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
     save_latents: bool = False
@@ -790,6 +790,8 @@ def main(args: Args) -> str:
     checkpoint = None
     if args.resume is not None:
         checkpoint = load_checkpoint(args.resume, args.env)
+        for name, before in (("latent_regularizer", "entropy"), ("actor_trains_decoders", True)):  # flags added later:
+            checkpoint["args"].setdefault(name, before)  # a checkpoint without one ran as the flag's value `before`
         changed = {
             k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
         }

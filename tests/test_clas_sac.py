@@ -295,3 +295,17 @@ def test_the_prior_regularizer_alone_pulls_saturated_latent_policies_back_onto_t
     mean, log_std = policy.gaussians(obs)
     torch.testing.assert_close(mean.mean().item(), 0.5, atol=0.05, rtol=0)
     torch.testing.assert_close(log_std.exp().mean().item(), 0.3, atol=0.03, rtol=0)
+
+
+def test_a_checkpoint_from_before_the_flags_resumes_only_with_the_behaviour_it_ran(tmp_path):
+    # written before --latent-regularizer and --actor-trains-decoders existed: the entropy bonus, decoders in the actor loss
+    run_dir = clas_sac.main(tiny_args(tmp_path / "a", save_model=True, latent_regularizer="entropy", actor_trains_decoders=True,
+                                      total_timesteps=60, warmup_steps=30))
+    checkpoint = torch.load(os.path.join(run_dir, "checkpoints", "step_60.pt"), weights_only=False)
+    del checkpoint["args"]["latent_regularizer"], checkpoint["args"]["actor_trains_decoders"]
+    old = str(tmp_path / "old.pt")
+    torch.save(checkpoint, old)
+    with pytest.raises(ValueError, match=r"flags differ from the checkpoint's run .*'latent_regularizer': \('entropy', 'prior'\)"):
+        clas_sac.main(tiny_args(tmp_path / "b", resume=old, total_timesteps=90, warmup_steps=30))
+    clas_sac.main(tiny_args(tmp_path / "c", resume=old, total_timesteps=90, warmup_steps=30, latent_regularizer="entropy",
+                            actor_trains_decoders=True))

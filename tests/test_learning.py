@@ -6,11 +6,10 @@ earn -33.7 (std 12.8 per episode) and zero actions -27.8; a scripted controller 
 the mean action's return over 20 evaluation episodes after 4,000 steps (500 of them random or,
 for LASER and CLAS, the warm-up) is above -24, about 3 standard errors of a 20-episode mean above
 the zero action. Measured, seeds 1 and 2: SINGLE -14.8 and -14.5, SHARED_Q -13.2 and -17.0,
-FULL_DEC -9.6 and -11.1, and with `--latent-regularizer prior` LASER -15.3 and -13.4, CLAS -17.3
-and -17.4. With the default, the paper's entropy bonus in latent space, CLAS ends at -56.0 and
--71.2 and LASER at -55.2 and -22.8, below random or barely above it; the test runs them with the
-prior regularizer, which diverged on dual-arm-peg-in-hole (README, CLAS design notes): the toy
-task does not settle the default.
+FULL_DEC -9.6 and -11.1, LASER -14.6 and -14.7, CLAS -16.0 and -17.0 (LASER and CLAS at their
+defaults: the latent policies regularized towards the prior, the decoders trained by the ELBO
+alone). With the paper's entropy bonus in latent space CLAS ended at -56.0 and -71.2 and LASER
+at -55.2 and -22.8, below random or barely above it (README, CLAS design notes).
 """
 
 import importlib
@@ -38,6 +37,4 @@ def toy_run(script, tmp_path, seed=1, **overrides):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_every_algorithm_beats_the_random_policy_on_the_toy_task(tmp_path, script):
-    # LASER and CLAS with the prior regularizer: with the default (the paper's entropy bonus) they do not learn it
-    overrides = {"latent_regularizer": "prior"} if script in ("laser_sac", "clas_sac") else {}
-    assert toy_run(script, tmp_path, **overrides) > THRESHOLD
+    assert toy_run(script, tmp_path) > THRESHOLD

@@ -55,8 +55,9 @@ def weight_summary(checkpoint):
 
 def record_run(script, tmp_path):
     module = importlib.import_module(script)
-    # the recording predates --latent-regularizer (LASER, CLAS): its runs had the paper's entropy bonus
-    paper = {"latent_regularizer": "entropy"} if "latent_regularizer" in module.Args.__dataclass_fields__ else {}
+    # the recording predates --latent-regularizer and --actor-trains-decoders (LASER, CLAS): its runs had the
+    # paper's entropy bonus and decoders trained by the actor loss too
+    paper = {"latent_regularizer": "entropy", "actor_trains_decoders": True} if "latent_regularizer" in module.Args.__dataclass_fields__ else {}
     module, args = tiny_args(script, tmp_path, save_model=True, **paper)
     torch.set_num_threads(1)
     run_dir = module.main(args)
