@@ -17,8 +17,11 @@ Every distribution is a tanh-squashed Gaussian.
 The first `--warmup-steps` environment steps take uniformly random actions and train only the
 latent action model. Then the policies act in latent space, the decoders map each agent's
 latent action to its robot's action, and SAC trains the policies against a central twin critic
-Q(o, u) on the original actions; the actor loss backpropagates through the decoders ("the
-policy updates also affect the decoder"), and the latent model keeps training on replay data.
+Q(o, u) on the original actions, and the latent model keeps training on replay data. Two defaults
+depart from the paper (README, CLAS): the latent policies are regularized towards the prior
+(KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, and the actor loss reaches the policies
+through the decoders without training them ("the policy updates also affect the decoder" in the
+paper); `--latent-regularizer entropy --actor-trains-decoders` is the paper's behaviour.
 The replay buffer stores the original actions u: latent actions would go stale as the decoders
 change. The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py clas_sac.py`
 shows the method.

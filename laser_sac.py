@@ -19,8 +19,10 @@ policies). LASER is clas_sac.py --observability full with one decoder instead of
 The first `--warmup-steps` environment steps take uniformly random actions and train only the
 latent action model, as in CLAS. Then the policy acts in latent space, the decoder maps its
 latent action to the joint action, and SAC trains the policy against a twin critic Q(o, u) on
-the original actions; the actor loss backpropagates through the decoder (as CLAS's does), and
-the latent model keeps training on replay data. The replay buffer stores the original actions
+the original actions, and the latent model keeps training on replay data. The defaults are
+CLAS's: the latent policy regularized towards the prior (KL(pi || p)), the decoder trained by the
+ELBO alone (the actor loss reaches the policy through it); `--latent-regularizer entropy
+--actor-trains-decoders` gives SAC's entropy bonus and a decoder the actor loss trains too. The replay buffer stores the original actions
 u: latent actions would go stale as the decoder changes. The SAC skeleton is sac_single.py's,
 line for line.
 
