@@ -9,12 +9,15 @@ which parameters LASER's and CLAS's actor optimizer holds (the decoders only wit
 """
 
 import importlib
+import types
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 import envs
+from helpers import scalars
 
 SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
 SHAPE = {"sac_single": "single", "laser_sac": "single", "sac_sharedq": "joint", "clas_sac": "joint", "sac_fulldec": "per_agent"}
@@ -200,3 +203,52 @@ def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(
     (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
     assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())  # the actor's steps ran
     assert all(p.requires_grad for p in getattr(model, decoders).parameters())  # unfrozen again after the actor step
+
+
+def toy_args(module, tmp_path, **overrides):
+    fields = module.Args.__dataclass_fields__
+    args = dict(env="cooperative-bar", seed=1, total_timesteps=300, batch_size=32, hidden_dim=16, buffer_size=1000,
+                eval_frequency=0, runs_dir=str(tmp_path))
+    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 100
+    if "model_hidden_dim" in fields:
+        args["model_hidden_dim"] = 16
+    args.update(overrides)
+    return module.Args(**args)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_critics_target_comes_from_the_target_networks(tmp_path, script):
+    # tau 1 copies the critics into the targets after every update, so the target networks are the online
+    # ones of the update before; tau 1e-9 keeps them at their start. The critics' losses can differ between
+    # the two only if the soft Bellman target is computed with the target networks, not with the online ones.
+    module = importlib.import_module(script)
+    copied = scalars(module.main(toy_args(module, tmp_path / "copied", tau=1.0)))
+    frozen = scalars(module.main(toy_args(module, tmp_path / "frozen", tau=1e-9)))
+    assert len(copied["losses/qf1_loss"]) >= 2
+    assert copied["losses/qf1_loss"] != frozen["losses/qf1_loss"]  # tau reaches nothing but the target networks
+
+
+ACTORS = {  # each script's policy network on a 3-entry observation and a 2-entry action (or latent) in [-1, 1]
+    "sac_single": lambda m: m.Actor(types.SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (3,)),
+                                                          action_space=gym.spaces.Box(-1, 1, (2,))), 16),
+    "sac_sharedq": lambda m: m.Actor(3, gym.spaces.Box(-1, 1, (2,)), 16),
+    "sac_fulldec": lambda m: m.Actor(3, gym.spaces.Box(-1, 1, (2,)), 16),
+    "laser_sac": lambda m: m.Actor(3, 2, 16),
+    "clas_sac": lambda m: m.Actor(3, 2, 16),
+}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_policys_log_probability_is_the_tanh_gaussians_density_jacobian_included(script):
+    module = importlib.import_module(script)
+    torch.manual_seed(0)
+    actor = ACTORS[script](module)
+    obs = torch.randn(64, 3)
+    with torch.no_grad():
+        y, log_prob, _ = actor.get_action(obs)
+        mean, log_std = actor(obs)
+    squashed = torch.distributions.TransformedDistribution(torch.distributions.Normal(mean, log_std.exp()),
+                                                           [torch.distributions.TanhTransform()])  # torch's own Jacobian
+    expected = squashed.log_prob(y.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1, keepdim=True)
+    assert log_prob.shape == (64, 1)
+    torch.testing.assert_close(log_prob, expected, rtol=1e-3, atol=1e-3)  # up to the scripts' 1e-6 guard in log(1 - y^2)
