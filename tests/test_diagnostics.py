@@ -18,7 +18,7 @@ import envs
 import laser_sac
 import sac_sharedq
 import sac_single
-from helpers import scalars
+from helpers import scalars, toy_args
 
 LAYOUT = envs.Layout((envs.Agent("A", slice(0, 2), slice(0, 2)), envs.Agent("B", slice(2, 4), slice(2, 4))), slice(4, 8))
 OBS_DIM, ACT_DIM, STD = 8, 4, 0.05
@@ -130,10 +130,7 @@ def test_laser_decoder_that_ignores_the_latent_has_no_gain():
 
 @pytest.mark.parametrize("module", [sac_single, sac_sharedq, laser_sac, clas_sac], ids=lambda m: m.__name__)
 def test_runs_log_the_diagnostics(tmp_path, module):
-    starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
-    extra = {"model_hidden_dim": 16} if "model_hidden_dim" in module.Args.__dataclass_fields__ else {}
-    run = module.main(module.Args(env="cooperative-bar", total_timesteps=300, batch_size=16, hidden_dim=16, buffer_size=1000,
-                                  eval_frequency=0, runs_dir=str(tmp_path), **{starts: 100}, **extra))
+    run = module.main(toy_args(module, tmp_path, batch_size=16))
     logged = {tag for tag in scalars(run) if tag.startswith("diagnostics/")}
     expected = {"diagnostics/entropy_policy0", "diagnostics/action_spread", "diagnostics/saturated_fraction"}
     if module in (laser_sac, clas_sac):

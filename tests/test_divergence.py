@@ -16,6 +16,7 @@ import pytest
 import torch
 
 import envs
+from helpers import toy_args
 
 SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
 NAN_FROM = 151  # the first environment step that pays NaN
@@ -32,14 +33,9 @@ def test_a_run_that_diverges_stops_naming_the_step_and_keeps_its_good_checkpoint
 
     monkeypatch.setattr(envs.CooperativeBar, "step", step)
     module = importlib.import_module(script)
-    fields = module.Args.__dataclass_fields__
-    args = dict(env="cooperative-bar", seed=1, total_timesteps=400, batch_size=32, hidden_dim=16, buffer_size=1000,
-                eval_frequency=0, save_model=True, save_interval=100, runs_dir=str(tmp_path))
-    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 100
-    if "model_hidden_dim" in fields:
-        args["model_hidden_dim"] = 16
+    args = toy_args(module, tmp_path, total_timesteps=400, save_model=True, save_interval=100)
     with pytest.raises(FloatingPointError, match=r"^(step \d+: (losses|diagnostics)/\S+ is nan|\S+ not saved: \S+ holds values that are not finite)"):
-        module.main(module.Args(**args))
+        module.main(args)
     (run_dir,) = glob.glob(os.path.join(tmp_path, "*"))
     assert os.path.exists(os.path.join(run_dir, "INCOMPLETE"))
     saved = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "*.pt")))

@@ -1,6 +1,7 @@
 """evaluate.py on checkpoints of tiny training runs: sweep, masking, latent analysis, coordination, video."""
 
 import csv
+import importlib
 import os
 
 import cv2
@@ -11,6 +12,7 @@ import torch
 import clas_sac
 import evaluate
 import sac_single
+from helpers import toy_args
 
 TASK = "dual-arm-lift"
 
@@ -156,16 +158,8 @@ def test_coordination_data_pairs_each_command_with_the_simulators_joint_velociti
 
 @pytest.mark.parametrize("script", ["sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac"])
 def test_every_scripts_deterministic_policy_draws_no_noise(tmp_path, script):
-    import importlib
-
     module = importlib.import_module(script)
-    fields = module.Args.__dataclass_fields__
-    args = dict(env="cooperative-bar", total_timesteps=60, batch_size=16, hidden_dim=16, eval_frequency=0, save_model=True,
-                runs_dir=str(tmp_path))
-    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 30
-    if "model_hidden_dim" in fields:
-        args["model_hidden_dim"] = 16
-    run_dir = module.main(module.Args(**args))
+    run_dir = module.main(toy_args(module, tmp_path, start=30, total_timesteps=60, batch_size=16, save_model=True))
     _, checkpoint = evaluate.load(os.path.join(run_dir, "checkpoints", "step_60.pt"))
     env = evaluate.make_env("cooperative-bar")
     obs, _ = env.reset(seed=0)

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 import envs
-from helpers import scalars
+from helpers import scalars, toy_args
 
 SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
 SHAPE = {"sac_single": "single", "laser_sac": "single", "sac_sharedq": "joint", "clas_sac": "joint", "sac_fulldec": "per_agent"}
@@ -158,13 +158,8 @@ def test_the_buffer_stores_terminations_and_never_time_limits(tmp_path, monkeypa
     monkeypatch.setattr(envs.CooperativeBar, "reset", reset)
     monkeypatch.setattr(envs.CooperativeBar, "step", step)
     module = importlib.import_module(script)
-    fields = module.Args.__dataclass_fields__
-    args = dict(env="cooperative-bar", seed=1, total_timesteps=85, batch_size=16, hidden_dim=16, buffer_size=1000,
-                max_episode_steps=10, eval_frequency=0, save_model=True, save_buffer=True, runs_dir=str(tmp_path))
-    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 40
-    if "model_hidden_dim" in fields:
-        args["model_hidden_dim"] = 16
-    run_dir = module.main(module.Args(**args))
+    run_dir = module.main(toy_args(module, tmp_path, start=40, total_timesteps=85, batch_size=16, max_episode_steps=10,
+                                   save_model=True, save_buffer=True))
     buffer = module.load_checkpoint(f"{run_dir}/checkpoints/step_85.pt")["buffer"]
     # episodes of 7 (terminated) and 10 (truncated) steps in turn: terminal rows 6, 23, 40, 57, 74
     expected = np.zeros(85)
@@ -203,17 +198,6 @@ def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(
     (actor_optimizer,) = [o for o, h in zip(made["optimizers"], held) if h == actor]
     assert all(actor_optimizer.state[p]["step"] > 0 for p in policy.parameters())  # the actor's steps ran
     assert all(p.requires_grad for p in getattr(model, decoders).parameters())  # unfrozen again after the actor step
-
-
-def toy_args(module, tmp_path, **overrides):
-    fields = module.Args.__dataclass_fields__
-    args = dict(env="cooperative-bar", seed=1, total_timesteps=300, batch_size=32, hidden_dim=16, buffer_size=1000,
-                eval_frequency=0, runs_dir=str(tmp_path))
-    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 100
-    if "model_hidden_dim" in fields:
-        args["model_hidden_dim"] = 16
-    args.update(overrides)
-    return module.Args(**args)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
