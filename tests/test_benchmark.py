@@ -323,7 +323,7 @@ def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_
     # two real sac_single runs of the toy task, one after the other; SIGTERM once the second has its first
     # checkpoint (the first has finished by then); --resume skips the first and continues the second
     flags = ["--algos", "sac_single", "--envs", "cooperative-bar", "--seeds", "1", "2", "--workers", "1",
-             "--checkpoint-interval", "200", "--extra=" + TINY.replace("300", "1000", 1) + " --hidden-dim 16"]
+             "--checkpoint-interval", "200", "--extra=" + TINY.replace("300", "2000", 1) + " --hidden-dim 16"]  # 1800 steps of margin after the first checkpoint
     command = [sys.executable, os.path.join(benchmark.REPO_DIR, "benchmark.py"), *flags]
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     subprocess.run(command + ["--runs-dir", str(whole)], check=True, capture_output=True, timeout=300)
