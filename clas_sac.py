@@ -526,9 +526,10 @@ class ReplayBuffer:
 
 # Losses, as the loop below calls them (Haarnoja et al. 2018); tests/test_losses.py checks each on known numbers.
 def soft_bellman_target(rewards, terminations, next_q1, next_q2, next_log_pi, alpha, gamma):
-    """r + gamma * (1 - terminated) * (min(Q1', Q2') - sum_i alpha_i * log pi_i(u'_i | .)), (batch,): the soft Bellman
-    backup (eq. 3) of the central critic, with every latent policy's entropy (or its KL to the prior) at its own temperature (next_log_pi: (batch, n))
-    and the smaller of the twin target critics against overestimation; a truncated episode bootstraps."""
+    """r + gamma * (1 - terminated) * (min(Q1', Q2') - sum_k alpha_k * log pi_k(v'_k | .)), (batch,): the soft Bellman
+    backup (eq. 3) of the central critic, with every latent policy's log-prob (or its KL to the prior) at its own
+    temperature (next_log_pi: (batch, n_policies)) and the smaller of the twin target critics against
+    overestimation; a truncated episode bootstraps."""
     min_qf_next_target = torch.min(next_q1, next_q2) - (alpha * next_log_pi).sum(1, keepdim=True)
     return rewards.flatten() + (1 - terminations.flatten()) * gamma * min_qf_next_target.view(-1)
 
@@ -539,7 +540,8 @@ def critic_losses(q1, q2, target):
 
 
 def policy_loss(log_pi, q1_pi, q2_pi, alpha):
-    """E[sum_i alpha_i * log pi_i(u_i | .) - min(Q1, Q2)(o, u)] (eq. 7), at v ~ pi(. | o) reparameterised and u its decoded action."""
+    """E[sum_k alpha_k * log pi_k(v_k | .) - min(Q1, Q2)(o, u)] (eq. 7), at v ~ pi(. | o) reparameterised, u its
+    decoded action."""
     return ((alpha * log_pi).sum(1, keepdim=True) - torch.min(q1_pi, q2_pi)).mean()
 
 
