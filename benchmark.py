@@ -213,7 +213,7 @@ def exp_name(command, algo):
 
 
 def newest_checkpoint(run_dir):
-    """The checkpoint of the highest step in `run_dir`/checkpoints (None if none)."""
+    """(step, path) of the checkpoint of the highest step in `run_dir`/checkpoints (None if none)."""
     folder = os.path.join(run_dir, "checkpoints")
     steps = {}
     if os.path.isdir(folder):
@@ -221,7 +221,7 @@ def newest_checkpoint(run_dir):
             match = re.fullmatch(r"step_(\d+)\.pt", name)
             if match:
                 steps[int(match.group(1))] = os.path.join(folder, name)
-    return steps[max(steps)] if steps else None
+    return (max(steps), steps[max(steps)]) if steps else None
 
 
 def resume_state(runs_dir, command, algo, env, seed):
@@ -236,7 +236,7 @@ def resume_state(runs_dir, command, algo, env, seed):
             return "skip", run_dir
     checkpoints = [c for c in map(newest_checkpoint, run_dirs) if c is not None]
     if checkpoints:  # of several interrupted attempts, the one that got furthest
-        return "resume", max(checkpoints, key=lambda c: int(re.search(r"step_(\d+)\.pt$", c).group(1)))
+        return "resume", max(checkpoints)[1]
     return "start", None
 
 
