@@ -6,43 +6,10 @@
     python benchmark.py --algos clas_sac --envs four-arm-lift --backend slurm --slurm-partition cpu
     python plot.py runs                                        # then the reward figure
 
-Each run is `python {algo}.py --env ENV --seed SEED --runs-dir RUNS_DIR [--extra] [--algo-extra]`,
-with this Python (`sys.executable`) and the script in this repository, in the order algorithm,
-then task, then seed. `--extra` and `--algo-extra` take one string of flags; write them with
-`=` (`--extra="--total-timesteps 1000"`) because the value starts with a dash.
-
-Local backend: a pool of `--workers` processes. Each run's stdout and stderr go to
-`{runs_dir}/logs/{env}__{algo}__{seed}.log` (overwritten by a rerun); a progress bar counts
-finished runs; at the end a table gives every run's status (ok, FAILED with its return code,
-INTERRUPTED, not run), wall time and log. The exit status is 1 if any run failed, 130 after
-Ctrl-C, which terminates the running children (their run directories keep the file
-`INCOMPLETE`, so plot.py skips them).
-
-A grid that is stopped (Ctrl-C, SIGTERM, a machine that goes down) continues with the same
-command plus `--resume`: a run whose directory in RUNS_DIR is finished (no `INCOMPLETE`) is
-skipped, one left `INCOMPLETE` continues from its newest checkpoint (the script's own `--resume`,
-in the same directory, its log appended to), and runs never started start. With
-`--checkpoint-interval N` every run saves a checkpoint with its replay buffer at about every N
-steps (`--save-model --save-buffer --save-interval N`), and the resumed grid logs the same numbers
-as an uninterrupted one. A run whose losses stop being finite ends with an error naming the step
-(its newest checkpoint is from before) and is reported FAILED.
-
-Workers: by default the usable cores // `--threads-per-run`, at least 1. A run is one process
-that alternates a simulator step (MuJoCo, one thread) and an SAC update (torch, one thread: the
-scripts' `--torch-threads 1`), so it keeps one core busy (99% CPU measured, Pendulum-v1) and
-the default is one worker per core. On the project's 2-core machine, shared with other work,
-that barely helps: two Pendulum-v1 runs of 1500 steps took 38.2 s one after the other and
-35.6 s side by side (1.07x), because the second worker competes for the core that the rest of
-the machine is using. Children get OMP_NUM_THREADS = `--threads-per-run` unless it is set, so
-numpy's BLAS does not start a thread per core in every run.
-
-Slurm backend (`pip install submitit`, imported only for it): one job per run, submitted as
-one job array through submitit's AutoExecutor forced onto Slurm (never a silent local
-fallback), with `--slurm-partition`, `--slurm-time-min`, `--slurm-cpus`, `--slurm-mem-gb`.
-Each job runs the same command, from the submitting directory, with its output in the same log
-file; submitit's own files go to `--slurm-folder`. The runner prints the job ids and returns;
-follow the jobs with `squeue`/`sacct` and the logs. The cluster's nodes must see this
-repository, this Python and RUNS_DIR at the same paths (a shared filesystem).
+Each run is `python {algo}.py --env ENV --seed SEED --runs-dir RUNS_DIR [--extra] [--algo-extra]`, in the order
+algorithm, task, seed; `--extra` and `--algo-extra` take one string of flags, written with `=`. Each run logs to
+`{runs_dir}/logs/{env}__{algo}__{seed}.log`; a table of every run's status ends the grid, the exit status is 1 if a
+run failed, 130 after Ctrl-C. `--resume` continues a stopped grid; `--backend slurm` submits one job per run (submitit).
 """
 
 import os
@@ -53,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Literal
 
@@ -86,9 +53,9 @@ class Args:
     dry_run: bool = False
     """print the commands, one per line, and run nothing"""
     checkpoint_interval: int | None = None
-    """add --save-model --save-buffer --save-interval N to every run: checkpoints with the replay buffer, from which --resume continues exactly"""
+    """add --save-model --save-buffer --save-interval N to every run: checkpoints with the buffer, for an exact --resume"""
     resume: bool = False
-    """continue a grid in RUNS_DIR: a run whose directory is finished (no INCOMPLETE) is skipped, one left INCOMPLETE continues from its newest checkpoint (the script's --resume), the others start"""
+    """continue a grid in RUNS_DIR: skip finished runs, resume INCOMPLETE ones from their newest checkpoint, start the rest"""
     backend: Literal["local", "slurm"] = "local"
     """where the runs go: this machine's process pool, or one Slurm job per run through submitit"""
     scripts_dir: str = REPO_DIR
@@ -122,14 +89,16 @@ class Result:
             return "skipped (finished before)"
         if self.resumed_from is not None and self.error is None:
             return f"{self.status}, resumed from {os.path.basename(self.resumed_from)}" + (
-                "" if self.returncode in (None, 0) else f" (rc={self.returncode})")
+                "" if self.returncode in (None, 0) else f" (rc={self.returncode})"
+            )
         if self.error is not None:
             return f"{self.status} ({self.error})"
         return self.status if self.returncode in (None, 0) else f"{self.status} (rc={self.returncode})"
 
 
-def available_algorithms(scripts_dir):
-    """Names of the algorithm scripts: top-level .py files that define a module-level ALGORITHM."""
+def available_algorithms(scripts_dir=REPO_DIR):
+    """Names of the algorithm scripts, sorted: top-level .py files that define a module-level ALGORITHM. The one list
+    of the algorithms: benchmark.py, evaluate.py, speed.py and the tests read it."""
     names = []
     for name in sorted(os.listdir(scripts_dir)):
         if name.endswith(".py"):
@@ -161,14 +130,18 @@ def validate(args):
     available = available_algorithms(args.scripts_dir)
     for algo in args.algos:
         if algo not in available:
-            why = "is not an algorithm script (no ALGORITHM)" if os.path.exists(os.path.join(args.scripts_dir, f"{algo}.py")) else "does not exist"
+            exists = os.path.exists(os.path.join(args.scripts_dir, f"{algo}.py"))
+            why = "is not an algorithm script (no ALGORITHM)" if exists else "does not exist"
             raise SystemExit(
                 f"benchmark.py: unknown algorithm {algo!r}: {os.path.join(args.scripts_dir, algo + '.py')} {why}; "
                 f"available: {', '.join(available) or 'none'}"
             )
     for env in args.envs:
         if "__" in env or not env:
-            raise SystemExit(f"benchmark.py: bad --envs value {env!r}: a task id may not be empty or hold '__' (the run directory's separator)")
+            raise SystemExit(
+                f"benchmark.py: bad --envs value {env!r}: a task id may not be empty or hold '__' "
+                "(the run directory's separator)"
+            )
     if args.workers is not None and args.workers < 1:
         raise SystemExit("benchmark.py: --workers must be at least 1")
     if args.threads_per_run < 1:
@@ -179,7 +152,9 @@ def validate(args):
     for item in args.algo_extra:
         algo, sep, flags = item.partition("=")
         if not sep or algo not in args.algos:
-            raise SystemExit(f"benchmark.py: --algo-extra {item!r} is not ALGO=FLAGS with ALGO one of --algos ({', '.join(args.algos)})")
+            raise SystemExit(
+                f"benchmark.py: --algo-extra {item!r} is not ALGO=FLAGS with ALGO one of --algos ({', '.join(args.algos)})"
+            )
         per_algo[algo] = per_algo.get(algo, []) + split_flags(flags, f"--algo-extra {algo}")
     return split_flags(args.extra, "--extra"), per_algo
 
@@ -192,11 +167,25 @@ def grid(args):
 def build_commands(args):
     """The command line of every run of the grid, in grid order (validates the arguments first)."""
     extra, per_algo = validate(args)
-    checkpoints = [] if args.checkpoint_interval is None else [
-        "--save-model", "--save-buffer", "--save-interval", str(args.checkpoint_interval)]
+    checkpoints = (
+        []
+        if args.checkpoint_interval is None
+        else ["--save-model", "--save-buffer", "--save-interval", str(args.checkpoint_interval)]
+    )
     return [
-        [sys.executable, os.path.join(args.scripts_dir, f"{algo}.py"), "--env", env, "--seed", str(seed),
-         "--runs-dir", args.runs_dir, *checkpoints, *extra, *per_algo.get(algo, [])]
+        [
+            sys.executable,
+            os.path.join(args.scripts_dir, f"{algo}.py"),
+            "--env",
+            env,
+            "--seed",
+            str(seed),
+            "--runs-dir",
+            args.runs_dir,
+            *checkpoints,
+            *extra,
+            *per_algo.get(algo, []),
+        ]
         for algo, env, seed in grid(args)
     ]
 
@@ -229,8 +218,11 @@ def resume_state(runs_dir, command, algo, env, seed):
     for the newest checkpoint of its directories left INCOMPLETE, else ("start", None). Its directories are
     `{env}__{exp_name}__{seed}__{time}` in RUNS_DIR, as the scripts name them."""
     prefix = f"{env}__{exp_name(command, algo)}__{seed}__"
-    run_dirs = sorted(os.path.join(runs_dir, name) for name in os.listdir(runs_dir) if name.startswith(prefix)) \
-        if os.path.isdir(runs_dir) else []
+    run_dirs = (
+        sorted(os.path.join(runs_dir, name) for name in os.listdir(runs_dir) if name.startswith(prefix))
+        if os.path.isdir(runs_dir)
+        else []
+    )
     for run_dir in run_dirs:
         if not os.path.exists(os.path.join(run_dir, "INCOMPLETE")):
             return "skip", run_dir
@@ -267,7 +259,8 @@ def run_local(commands, workers, logs, env=None, progress=True, resumed_from=Non
     re-raised, so the caller reports every run either way. `resumed_from`: per command, the
     checkpoint it continues from or None; a resumed run's log is appended to, not overwritten.
     """
-    results = [Result(command, log, resumed_from=r) for command, log, r in zip(commands, logs, resumed_from or [None] * len(commands))]
+    resumed_from = resumed_from or [None] * len(commands)
+    results = [Result(command, log, resumed_from=r) for command, log, r in zip(commands, logs, resumed_from)]
     running, lock, stopping = {}, threading.Lock(), threading.Event()
 
     def run_one(i):
@@ -285,8 +278,14 @@ def run_local(commands, workers, logs, env=None, progress=True, resumed_from=Non
                     start = time.monotonic()
                     # Its own process group: a Ctrl-C reaches only this runner, which then stops the
                     # children itself, so a child killed by Ctrl-C is reported INTERRUPTED, not FAILED.
-                    running[i] = subprocess.Popen(result.command, stdout=log, stderr=subprocess.STDOUT,
-                                                  stdin=subprocess.DEVNULL, env=env, process_group=0)
+                    running[i] = subprocess.Popen(
+                        result.command,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                        stdin=subprocess.DEVNULL,
+                        env=env,
+                        process_group=0,
+                    )
                 result.returncode = running[i].wait()
                 result.wall_s = time.monotonic() - start
             result.status = "ok" if result.returncode == 0 else "INTERRUPTED" if stopping.is_set() else "FAILED"
@@ -313,9 +312,14 @@ def run_local(commands, workers, logs, env=None, progress=True, resumed_from=Non
     try:
         futures = [pool.submit(run_one, i) for i in range(len(commands))]
         bar = tqdm(total=len(commands), desc="runs", unit="run", disable=not progress, file=sys.stderr)
-        for _ in as_completed(futures):
-            bar.update()
-            bar.set_postfix(failed=sum(r.status == "FAILED" for r in results))
+        pending = set(futures)
+        while pending:
+            # Short waits, never one without a timeout: the kernel may hand a signal to a worker thread, and Python
+            # runs its handler only once the main thread executes again (issue 13: SIGTERM ignored under load).
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            bar.update(len(done))
+            if done:
+                bar.set_postfix(failed=sum(r.status == "FAILED" for r in results))
     except KeyboardInterrupt:
         stop_children()
     finally:
@@ -348,8 +352,9 @@ def run_logged(command, log, cwd, threads_per_run):
     with open(log, "a" if "--resume" in command else "w") as f:  # a resumed run's log goes on
         f.write(f"$ {shlex.join(command)}\n")
         f.flush()
-        returncode = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     cwd=cwd, env=child_env(threads_per_run))
+        returncode = subprocess.call(
+            command, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=cwd, env=child_env(threads_per_run)
+        )
     if returncode != 0:
         raise RuntimeError(f"{shlex.join(command)} exited with {returncode}; see {log}")
     return log
@@ -365,8 +370,14 @@ def submit_slurm(commands, logs, args):
         executor = submitit.AutoExecutor(folder=args.slurm_folder or os.path.join(args.runs_dir, "slurm"), cluster="slurm")
     except RuntimeError as error:  # submitit's "Could not detect srun"
         raise SystemExit(f"benchmark.py: --backend slurm: {error}")
-    parameters = {"name": "clas-benchmark", "timeout_min": args.slurm_time_min, "cpus_per_task": args.slurm_cpus,
-                  "mem_gb": args.slurm_mem_gb, "nodes": 1, "tasks_per_node": 1}
+    parameters = {
+        "name": "clas-benchmark",
+        "timeout_min": args.slurm_time_min,
+        "cpus_per_task": args.slurm_cpus,
+        "mem_gb": args.slurm_mem_gb,
+        "nodes": 1,
+        "tasks_per_node": 1,
+    }
     if args.slurm_partition is not None:
         parameters["slurm_partition"] = args.slurm_partition
     executor.update_parameters(**parameters)
@@ -386,7 +397,10 @@ def main(args):
     states = [("start", None)] * len(commands)
     if args.resume:  # finished runs are skipped; interrupted ones continue from their newest checkpoint
         states = [resume_state(args.runs_dir, command, *run) for command, run in zip(commands, grid(args))]
-        commands = [command + ["--resume", where] if state == "resume" else command for command, (state, where) in zip(commands, states)]
+        commands = [
+            command + ["--resume", where] if state == "resume" else command
+            for command, (state, where) in zip(commands, states)
+        ]
     todo = [i for i, (state, _) in enumerate(states) if state != "skip"]
     if args.dry_run:
         for command, (state, where) in zip(commands, states):
@@ -399,15 +413,24 @@ def main(args):
             print(f"job {job.job_id}: {shlex.join(commands[i])}  (log: {logs[i]})")
         return 0
     workers = args.workers or default_workers(args.threads_per_run)
-    print(f"{len(todo)} runs ({len(commands) - len(todo)} skipped, finished before), {workers} at a time; logs in {os.path.join(args.runs_dir, 'logs')}", file=sys.stderr)
+    print(
+        f"{len(todo)} runs ({len(commands) - len(todo)} skipped, finished before), {workers} at a time; "
+        f"logs in {os.path.join(args.runs_dir, 'logs')}",
+        file=sys.stderr,
+    )
     # SIGTERM and SIGHUP (kill, a closed terminal) stop the grid like Ctrl-C: no orphaned runs
     handlers = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGTERM, signal.SIGHUP):
             handlers[signum] = signal.signal(signum, raise_keyboard_interrupt)
     try:
-        ran = run_local([commands[i] for i in todo], workers, [logs[i] for i in todo], env=child_env(args.threads_per_run),
-                        resumed_from=[states[i][1] if states[i][0] == "resume" else None for i in todo])
+        ran = run_local(
+            [commands[i] for i in todo],
+            workers,
+            [logs[i] for i in todo],
+            env=child_env(args.threads_per_run),
+            resumed_from=[states[i][1] if states[i][0] == "resume" else None for i in todo],
+        )
     finally:
         for signum, handler in handlers.items():
             signal.signal(signum, handler)

@@ -1,51 +1,27 @@
 """CLAS: decentralized agents acting in a learned central latent action space, trained with SAC.
 
-"CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action Spaces" (Aljalbout,
-Karl, van der Smagt, L4DC 2023), Method section. A conditional VAE, the latent action model,
-is trained on replay data with the ELBO (paper eq. elbo_posg):
+"CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action Spaces" (Aljalbout, Karl, van der Smagt,
+L4DC 2023), Method. A conditional VAE, the latent action model, is trained on replay data with the ELBO (paper
+eq. elbo_posg)
 
     E_q[log p_theta(u | o, v)] - KL(q_phi(v | o, u) || p_psi(v | o))
 
-with an encoder q_phi that sees every agent's observation and action, one decoder per agent
-(the likelihood factorizes over agents), and a policy-like prior p_psi trained by the same loss.
-Under partial observability (default) the latent is v = [v_1, ..., v_N, v_c]: decoder i is
-p(u_i | o_i, o_c, v_i, v_c), each agent has its own policy pi_i(v_i | o_i), and all agents share
-one central policy pi_c(v_c | o_c); the prior factorizes the same way. Under full observability
-(`--observability full`) v = v_c, one policy pi(v | o) is shared, and decoder i is p(u_i | o, v).
-Every distribution is a tanh-squashed Gaussian.
+with an encoder over every agent's observation and action, one decoder per agent and an observation-conditioned
+prior. Under partial observability (default) v = [v_1, ..., v_N, v_c]: decoder i is p(u_i | o_i, o_c, v_i, v_c),
+agent i's policy pi_i(v_i | o_i), and all agents share the central pi_c(v_c | o_c); with `--observability full`
+v = v_c and one pi(v | o). The first `--warmup-steps` steps take uniform random actions and train only the
+latent model; then SAC trains the latent policies against a central twin critic Q(o, u) on the decoded actions.
+The buffer stores u, never v. While exploring, every agent's copy of pi_c draws from one identically seeded
+stream (`SharedNoise`), so their v_c agree without communication.
 
-The first `--warmup-steps` environment steps take uniformly random actions and train only the
-latent action model. Then the policies act in latent space, the decoders map each agent's
-latent action to its robot's action, and SAC trains the policies against a central twin critic
-Q(o, u) on the original actions, and the latent model keeps training on replay data. Two defaults
-depart from the paper (README, CLAS): the latent policies are regularized towards the prior
-(KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, and the actor loss reaches the policies
-through the decoders without training them ("the policy updates also affect the decoder" in the
-paper); `--latent-regularizer entropy --actor-trains-decoders` is the paper's behaviour.
-The replay buffer stores the original actions u: latent actions would go stale as the decoders
-change. The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py clas_sac.py`
-shows the method.
+Two defaults depart from the paper (docs/algorithms.md, "CLAS"): the latent policies are regularized towards
+the prior (KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, and the ELBO alone trains the decoders;
+`--latent-regularizer entropy --actor-trains-decoders` is the paper's behaviour.
 
     python clas_sac.py --env four-arm-lift --seed 1
     python clas_sac.py --env dual-arm-lift --observability full
 
-Decentralized execution: each agent i needs only o_i, o_c, its pi_i, a copy of pi_c and its
-decoder. While exploring, the copies of pi_c must draw the same v_c: their noise comes from one
-random stream, a `torch.Generator` seeded alike in every agent (`SharedNoise`); with the mean
-action they agree anyway. This script simulates the agents in one process and draws v_c once.
-
-`--num-envs N` runs N environments as in sac_single.py (one subprocess each for N > 1, each
-reset with its own episode seeds). Steps are counted per environment: an iteration takes N
-steps, then the updates their schedule asks for (--train-frequency, --gradient-steps, as in
-sac_single.py): of the latent model throughout and, after the warm-up, of SAC; the warm-up, the
-schedule and the update-to-data ratio are the same at any N. The shared stream gives pi_c's
-noise for all N environments in one (N, dim(v_c)) draw.
-
-Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first step at
-or after every `--save-interval` steps at which every environment ends an episode, and at the
-end, holding every module (policies, critics and targets, encoder, decoders, prior), every
-optimizer, the temperatures, the counters (an episode counter per environment), the RNG states
-(with the shared-noise stream) and, with `--save-buffer`, the replay buffer.
+The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py clas_sac.py` shows the method.
 """
 
 import os
@@ -82,7 +58,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled by default"""
     torch_threads: int = 1
-    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    """CPU threads for torch (1: small networks on a shared CPU rarely gain from more; docs/speed.md)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
     wandb_project_name: str = "clas"
@@ -90,17 +66,21 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
-    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; "
+    "needs moviepy and render_mode="rgb_array")"""
     runs_dir: str = "runs"
     """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
     save_model: bool = False
-    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    """whether to write checkpoints to `{run_dir}/checkpoints` (at episode boundaries, with every network, optimizer and RNG
+    state)"""
     save_interval: int = 100_000
     """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
     save_buffer: bool = False
-    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per
+    transition)"""
     resume: str | None = None
-    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+    """path of a checkpoint to continue from; "
+    "the other flags must match the checkpoint's run, except the run-management ones"""
 
     # Algorithm specific arguments
     env: str = "dual-arm-peg-in-hole"
@@ -124,7 +104,8 @@ class Args:
     q_lr: float = 3e-4
     """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
     train_frequency: int = 1
-    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with --gradient-steps 2)"""
+    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with
+    --gradient-steps 2)"""
     gradient_steps: int = 1
     """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
     policy_frequency: int = 2
@@ -148,9 +129,11 @@ class Args:
     observability: Literal["partial", "full"] = "partial"
     """partial: v = [v_1..v_N, v_c], pi_i(v_i | o_i) and a shared pi_c(v_c | o_c); full: v = v_c, one pi(v | o)"""
     latent_agent_dim: int | None = None
-    """size of each agent's latent v_i (partial only); None: that agent's action size, so the decoders can reproduce the warm-up's uniform actions"""
+    """size of each agent's latent v_i (partial only); None: that agent's action size, so the decoders can reproduce the
+    warm-up's uniform actions"""
     latent_shared_dim: int | None = None
-    """size of the central latent v_c; None: 6 under partial observability (the paper's example: a wrench on the object), the joint action size under full"""
+    """size of the central latent v_c; None: 6 under partial observability (the paper's example: a wrench on the object), the
+    joint action size under full"""
     model_hidden_dim: int = 256
     """units in each of the three hidden layers of encoder and decoders (the paper: three hidden layers)"""
     model_lr: float = 3e-4
@@ -158,13 +141,17 @@ class Args:
     kl_weight: float = 1.0
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
     decoder_std: float | None = 0.1
-    """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
+    """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions
+    (KL -> 0, v ignored; docs/algorithms.md)"""
     latent_regularizer: Literal["entropy", "prior"] = "prior"
-    """what the temperature weighs in the latent policies' loss: "prior", KL(pi_k(. | o_k) || p_k(. | o_k)) in closed form, the KL to the latent model's prior (SPiRL), or "entropy", log pi, SAC's own bonus (the paper's; it does not learn the toy task: README)"""
+    """what the temperature weighs in the latent policies' loss: "prior", KL(pi_k(. | o_k) || p_k(. | o_k)) in closed form, the
+    KL to the latent model's prior (SPiRL), or "entropy", log pi, SAC's own bonus (the paper's; it does not learn the toy
+    task: README)"""
     target_kl: float = 0.5
     """with --latent-regularizer prior: the temperature's target for KL(pi_k || p_k), nats per latent dimension"""
     actor_trains_decoders: bool = False
-    """whether the actor loss also trains the decoders, through the decoded action (the paper's: "the policy updates also affect the decoder"; on dual-arm-peg-in-hole it wiped out the latent model, README); off, the ELBO alone trains them"""
+    """whether the actor loss also trains the decoders, through the decoded action (the paper's: "the policy updates also
+    affect the decoder"; on dual-arm-peg-in-hole it wiped out the latent model, README); off, the ELBO alone trains them"""
     mask_shared_latent: bool = False
     """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
     save_latents: bool = False
@@ -173,9 +160,20 @@ class Args:
 
 # Flags that may differ between a run and its resumption: they do not change the numbers.
 RESUME_MAY_CHANGE = {
-    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
-    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
-    "total_timesteps", "save_latents",
+    "exp_name",
+    "cuda",
+    "torch_threads",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "runs_dir",
+    "save_model",
+    "save_interval",
+    "save_buffer",
+    "resume",
+    "total_timesteps",
+    "save_latents",
 }
 
 
@@ -199,7 +197,10 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
             env.action_space.seed(seed)
             return env
         except Exception as error:
-            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            warnings.warn(
+                f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: "
+                f"{error}); continuing without video"
+            )
             if env is not None:
                 env.close()
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
@@ -226,9 +227,12 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
     `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
     Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
     --policy-frequency and --target-network-frequency count these numbers."""
-    return [(step, (step // train_frequency - 1) * gradient_steps + g)
-            for step in range(first_step, last_step + 1) if step % train_frequency == 0
-            for g in range(1, gradient_steps + 1)]
+    return [
+        (step, (step // train_frequency - 1) * gradient_steps + g)
+        for step in range(first_step, last_step + 1)
+        if step % train_frequency == 0
+        for g in range(1, gradient_steps + 1)
+    ]
 
 
 def episode_seed(seed, stream, episode):
@@ -278,7 +282,10 @@ class Actor(nn.Module):
     def get_action(self, x, generator=None):
         """(sampled latent action, its log-probability, mean latent action); the sample is reparameterised.
         `generator`: the random stream of the noise (SharedNoise for pi_c), torch's global one if None."""
-        mean, log_std = self(x)
+        return self.sample(*self(x), generator)
+
+    def sample(self, mean, log_std, generator=None):
+        """get_action from the pre-tanh mean and log-std (`forward`'s output)."""
         std = log_std.exp()
         x_t = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)  # reparameterization
         y_t = torch.tanh(x_t)
@@ -300,17 +307,24 @@ class Policy(nn.Module):
     def __init__(self, latent, hidden_dim=256):
         super().__init__()
         self.latent = latent
-        self.actors = nn.ModuleList(Actor(len(obs), size, hidden_dim) for obs, size in zip(latent.policy_obs, latent.policy_sizes))
+        self.actors = nn.ModuleList(
+            Actor(len(obs), size, hidden_dim) for obs, size in zip(latent.policy_obs, latent.policy_sizes)
+        )
 
-    def get_action(self, obs, shared_noise=None):
-        """`shared_noise`: the generator all agents' copies of pi_c draw from while acting (SharedNoise)."""
-        samples, log_probs, means = [], [], []
+    def get_action(self, obs, shared_noise=None, kl_to=None):
+        """`shared_noise`: the generator all agents' copies of pi_c draw from while acting (SharedNoise).
+        `kl_to` (LatentActionModel.prior_kl): return each policy's KL(pi_k || p_k) in place of its log-probability."""
+        samples, log_probs, means, gaussians = [], [], [], []
         for k, (actor, index) in enumerate(zip(self.actors, self.latent.policy_obs)):
             generator = shared_noise if k == self.latent.shared_policy else None
-            v, log_prob, mean = actor.get_action(obs[:, index], generator)
+            gaussian = actor(obs[:, index])
+            v, log_prob, mean = actor.sample(*gaussian, generator)
             samples.append(v)
             log_probs.append(log_prob)
             means.append(mean)
+            gaussians.append(gaussian)
+        if kl_to is not None:  # one forward pass of the policies serves the sample and the KL
+            log_probs = [kl_to(obs, torch.cat([m for m, _ in gaussians], 1), torch.cat([s for _, s in gaussians], 1))]
         return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
 
     def get_mean_action(self, obs):
@@ -393,7 +407,9 @@ class LatentLayout:
             starts = np.cumsum([0] + self.policy_sizes)
             lat_c = torch.arange(starts[-2], starts[-1], device=device)
             self.decoder_obs = [torch.cat([o, obs_c]) for o in obs_i]  # decoder i: (o_i, o_c, v_i, v_c)
-            self.decoder_latent = [torch.cat([torch.arange(starts[i], starts[i + 1], device=device), lat_c]) for i in range(len(obs_i))]
+            self.decoder_latent = [
+                torch.cat([torch.arange(starts[i], starts[i + 1], device=device), lat_c]) for i in range(len(obs_i))
+            ]
         else:
             shared_size = latent_shared_dim or sum(act_sizes)
             self.policy_obs, self.policy_sizes = [obs_all], [shared_size]  # pi(v | o)
@@ -428,8 +444,10 @@ class LatentActionModel(nn.Module):
 
     def decode(self, obs, v):
         """Pre-tanh mean and log-std of the joint action u, agents' parts in action order."""
-        parts = [decoder(torch.cat([obs[:, o], v[:, lat]], 1))
-                 for decoder, o, lat in zip(self.decoders, self.latent.decoder_obs, self.latent.decoder_latent)]
+        parts = [
+            decoder(torch.cat([obs[:, o], v[:, lat]], 1))
+            for decoder, o, lat in zip(self.decoders, self.latent.decoder_obs, self.latent.decoder_latent)
+        ]
         mean, log_std = torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
         if self.decoder_log_std is not None:  # --decoder-std: a fixed likelihood width, see Args
             log_std = torch.full_like(mean, self.decoder_log_std)
@@ -452,8 +470,13 @@ class LatentActionModel(nn.Module):
         with torch.no_grad():
             mean_p, log_std_p = self.prior(obs)
         starts = np.cumsum([0] + self.latent.policy_sizes)
-        return torch.stack([gaussian_kl(mean[:, a:b], log_std[:, a:b], mean_p[:, a:b], log_std_p[:, a:b])
-                            for a, b in zip(starts[:-1], starts[1:])], 1)
+        return torch.stack(
+            [
+                gaussian_kl(mean[:, a:b], log_std[:, a:b], mean_p[:, a:b], log_std_p[:, a:b])
+                for a, b in zip(starts[:-1], starts[1:])
+            ],
+            1,
+        )
 
     def elbo_terms(self, obs, actions):
         """Per sample: reconstruction log-likelihood E_q[log p(u | o, v)] (one reparameterised sample),
@@ -512,9 +535,13 @@ class ReplayBuffer:
     def state_dict(self):
         n = self.size
         return {
-            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
-            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
-            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+            "pos": self.pos,
+            "full": self.full,
+            "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(),
+            "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(),
+            "terminations": self.terminations[:n].cpu(),
         }
 
     def load_state_dict(self, state):
@@ -559,7 +586,8 @@ def polyak_update(online, target, tau):
 
 
 def elbo_loss(reconstruction, kl, kl_weight):
-    """The negative ELBO (paper eq. elbo_posg), batch mean: -(E_q[log p(u | o, v)] - kl_weight * KL(q(v | o, u) || p(v | o)))."""
+    """The negative ELBO (paper eq. elbo_posg), batch mean: "
+    "-(E_q[log p(u | o, v)] - kl_weight * KL(q(v | o, u) || p(v | o)))."""
     return -(reconstruction - kl_weight * kl).mean()
 
 
@@ -663,10 +691,16 @@ def evaluate(policy, model, env, num_episodes, seed, device, mask_shared_latent=
 def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False):
     """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (action, latent action v)."""
     args = checkpoint["args"]
-    latent = LatentLayout(env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"], device)
+    latent = LatentLayout(
+        env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"], device
+    )
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
-    policy, model = Policy(latent, args["hidden_dim"]).to(device), LatentActionModel(
-        latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"], args["decoder_std"]).to(device)
+    policy, model = (
+        Policy(latent, args["hidden_dim"]).to(device),
+        LatentActionModel(latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"], args["decoder_std"]).to(
+            device
+        ),
+    )
     policy.load_state_dict(checkpoint["policy"])
     model.load_state_dict(checkpoint["model"])
 
@@ -684,7 +718,8 @@ def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
     if args.env not in envs.MULTI_AGENT_IDS:  # CLAS needs the agents' layout (o_i, o_c, u_i) of a project task
         raise ValueError(
-            f"--env {args.env!r} has no multi-agent layout: CLAS needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
+            f"--env {args.env!r} has no multi-agent layout: "
+            f"CLAS needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
     if args.total_timesteps <= 0:
         raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
@@ -697,8 +732,22 @@ def check_args(args):
         raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
-    for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
-                 "num_envs", "model_hidden_dim", "latent_agent_dim", "latent_shared_dim", "decoder_std", "target_kl"):
+    for name in (
+        "train_frequency",
+        "gradient_steps",
+        "policy_frequency",
+        "target_network_frequency",
+        "hidden_dim",
+        "eval_episodes",
+        "save_interval",
+        "torch_threads",
+        "num_envs",
+        "model_hidden_dim",
+        "latent_agent_dim",
+        "latent_shared_dim",
+        "decoder_std",
+        "target_kl",
+    ):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -715,7 +764,9 @@ def check_args(args):
     if args.save_buffer and not args.save_model:
         raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
     if args.observability == "full" and args.latent_agent_dim is not None:
-        raise ValueError(f"--latent-agent-dim={args.latent_agent_dim} sizes v_i, which exists only with --observability partial")
+        raise ValueError(
+            f"--latent-agent-dim={args.latent_agent_dim} sizes v_i, which exists only with --observability partial"
+        )
     if args.kl_weight < 0 or args.model_lr <= 0:
         raise ValueError(f"need --kl-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.model_lr}")
 
@@ -727,7 +778,9 @@ def save_checkpoint(path, checkpoint):
         if isinstance(part, dict):
             for key, value in part.items():
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
-                    raise FloatingPointError(f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)")
+                    raise FloatingPointError(
+                        f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)"
+                    )
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
@@ -753,7 +806,9 @@ def load_checkpoint(path, env_id=None, device="cpu"):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
-        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+        raise ValueError(
+            f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}"
+        )
     if checkpoint["algorithm"] != ALGORITHM:
         raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
     if checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -798,7 +853,9 @@ def main(args: Args) -> str:
         for name, before in (("latent_regularizer", "entropy"), ("actor_trains_decoders", True)):  # flags added later:
             checkpoint["args"].setdefault(name, before)  # a checkpoint without one ran as the flag's value `before`
         changed = {
-            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+            k: (v, getattr(args, k))
+            for k, v in checkpoint["args"].items()
+            if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
         }
         if changed:
             raise ValueError(
@@ -828,7 +885,10 @@ def main(args: Args) -> str:
     # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
     env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
     if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+        raise ValueError(
+            f"--env {args.env!r}: "
+            f"only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}"
+        )
     vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
 
     # CLAS: latent layout, policies, latent action model; central critics on the original actions
@@ -845,7 +905,8 @@ def main(args: Args) -> str:
     qf2_target.load_state_dict(qf2.state_dict())
     # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
     q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
-    # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method; --no-actor-trains-decoders: the ELBO alone)
+    # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method;
+    # --no-actor-trains-decoders: the ELBO alone)
     decoders = list(model.decoders.parameters()) if args.actor_trains_decoders else []
     actor_optimizer = optim.Adam(list(policy.parameters()) + decoders, lr=args.policy_lr, fused=True)
     model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr, fused=True)
@@ -861,15 +922,24 @@ def main(args: Args) -> str:
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((len(latent.policy_sizes),), args.alpha, device=device)
+    kl_to = model.prior_kl if args.latent_regularizer == "prior" else None  # what the temperatures weigh, see Args
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # stores u, not v: latent actions would go stale
 
     global_step = 0  # environment steps taken, in all environments together
     episodes = [0] * args.num_envs  # index of each environment's current episode among its own
     if checkpoint is not None:
-        for name, module in [("policy", policy), ("model", model), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target),
-                             ("qf2_target", qf2_target), ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer),
-                             ("model_optimizer", model_optimizer)]:
+        for name, module in [
+            ("policy", policy),
+            ("model", model),
+            ("qf1", qf1),
+            ("qf2", qf2),
+            ("qf1_target", qf1_target),
+            ("qf2_target", qf2_target),
+            ("actor_optimizer", actor_optimizer),
+            ("q_optimizer", q_optimizer),
+            ("model_optimizer", model_optimizer),
+        ]:
             module.load_state_dict(checkpoint[name])
         if args.autotune:
             with torch.no_grad():
@@ -880,7 +950,9 @@ def main(args: Args) -> str:
         if checkpoint["buffer"] is not None:
             rb.load_state_dict(checkpoint["buffer"])
         else:
-            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+            warnings.warn(
+                f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume"
+            )
         if not checkpoint["episode_boundary"]:
             warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
         run_name = checkpoint["run_name"]
@@ -894,8 +966,12 @@ def main(args: Args) -> str:
         f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
     if args.track:
         wandb.init(
-            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-            config=vars(args), name=run_name, save_code=True,
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
         )
     # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
     writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
@@ -923,8 +999,12 @@ def main(args: Args) -> str:
             actions = vec_env.action_space.sample()
         else:  # sample v from the latent policies (v_c from the agents' shared stream, a row per env), decode it to u
             with torch.no_grad():
-                _, actions = act(policy, model, torch.as_tensor(obs, dtype=torch.float32, device=device),
-                                 shared_noise=shared_noise.generator)
+                _, actions = act(
+                    policy,
+                    model,
+                    torch.as_tensor(obs, dtype=torch.float32, device=device),
+                    shared_noise=shared_noise.generator,
+                )
             actions = actions.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
@@ -952,7 +1032,9 @@ def main(args: Args) -> str:
         # ALGO LOGIC: training: --gradient-steps updates after every --train-frequency-th step, those of this
         # iteration's N steps in order. The latent action model trains at every update, warm-up included,
         # once the buffer holds a batch.
-        for step, update_step in scheduled_updates(global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps):
+        for step, update_step in scheduled_updates(
+            global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps
+        ):
             if not rb.full and rb.size - (global_step - step) < args.batch_size:  # the size after step's row
                 continue
             data = rb.sample(args.batch_size)
@@ -976,15 +1058,15 @@ def main(args: Args) -> str:
             if step <= args.warmup_steps:
                 continue
             with torch.no_grad():
-                next_latents, next_log_pis, _ = policy.get_action(data.next_observations)
-                if args.latent_regularizer == "prior":  # the soft value's bonus: -KL to the prior, not the entropy
-                    next_log_pis = model.prior_kl(data.next_observations, *policy.gaussians(data.next_observations))
+                # with --latent-regularizer prior the soft value's bonus is -KL to the prior, not the entropy
+                next_latents, next_log_pis, _ = policy.get_action(data.next_observations, kl_to=kl_to)
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
                 # soft Bellman backup (Haarnoja et al. 2018, eq. 3): every latent policy's entropy, each with its temperature
-                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
-                                                   next_log_pis, alpha, args.gamma)
+                next_q_value = soft_bellman_target(
+                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_log_pis, alpha, args.gamma
+                )
 
             qf1_a_values = qf1(data.observations, data.actions).view(-1)
             qf2_a_values = qf2(data.observations, data.actions).view(-1)
@@ -1002,9 +1084,8 @@ def main(args: Args) -> str:
                 qf2.requires_grad_(False)
                 model.decoders.requires_grad_(args.actor_trains_decoders)  # off: dQ/dv still flows through them
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
-                    latents, log_pis, _ = policy.get_action(data.observations)
-                    if args.latent_regularizer == "prior":  # SPiRL: stay near where the decoders were trained
-                        log_pis = model.prior_kl(data.observations, *policy.gaussians(data.observations))
+                    # with --latent-regularizer prior, SPiRL's KL: stay near where the decoders were trained
+                    latents, log_pis, _ = policy.get_action(data.observations, kl_to=kl_to)
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoders learn too
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
@@ -1052,8 +1133,15 @@ def main(args: Args) -> str:
 
         if eval_env is not None and global_step % args.eval_frequency < args.num_envs:
             eval_return, success_rate, trace = evaluate(
-                policy, model, eval_env, args.eval_episodes, args.seed, device, args.mask_shared_latent,
-                video_name=f"eval-step-{global_step}", record=True,
+                policy,
+                model,
+                eval_env,
+                args.eval_episodes,
+                args.seed,
+                device,
+                args.mask_shared_latent,
+                video_name=f"eval-step-{global_step}",
+                record=True,
             )
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             if success_rate is not None:
@@ -1065,29 +1153,32 @@ def main(args: Args) -> str:
         # checkpoint at the first step at or after each save interval at which every environment's
         # episode ends (exact resume), and at the end
         if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
-            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
-                "algorithm": ALGORITHM,
-                "format": CHECKPOINT_FORMAT,
-                "env_id": args.env,
-                "args": asdict(args),
-                "run_name": run_name,
-                "global_step": global_step,
-                "episodes": episodes,
-                "episode_boundary": bool(dones.all()),
-                "policy": policy.state_dict(),
-                "model": model.state_dict(),
-                "qf1": qf1.state_dict(),
-                "qf2": qf2.state_dict(),
-                "qf1_target": qf1_target.state_dict(),
-                "qf2_target": qf2_target.state_dict(),
-                "actor_optimizer": actor_optimizer.state_dict(),
-                "q_optimizer": q_optimizer.state_dict(),
-                "model_optimizer": model_optimizer.state_dict(),
-                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
-                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                "rng": get_rng_state(vec_env, shared_noise),
-                "buffer": rb.state_dict() if args.save_buffer else None,
-            })
+            save_checkpoint(
+                os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"),
+                {
+                    "algorithm": ALGORITHM,
+                    "format": CHECKPOINT_FORMAT,
+                    "env_id": args.env,
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "episodes": episodes,
+                    "episode_boundary": bool(dones.all()),
+                    "policy": policy.state_dict(),
+                    "model": model.state_dict(),
+                    "qf1": qf1.state_dict(),
+                    "qf2": qf2.state_dict(),
+                    "qf1_target": qf1_target.state_dict(),
+                    "qf2_target": qf2_target.state_dict(),
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "q_optimizer": q_optimizer.state_dict(),
+                    "model_optimizer": model_optimizer.state_dict(),
+                    "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                    "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                    "rng": get_rng_state(vec_env, shared_noise),
+                    "buffer": rb.state_dict() if args.save_buffer else None,
+                },
+            )
             next_save = (global_step // args.save_interval + 1) * args.save_interval
         progress.update(args.num_envs)
 

@@ -3,23 +3,11 @@
     python evaluate.py FULL_DEC.pt SHARED_Q.pt CLAS.pt --sweep          # the robustness table, side by side
     python evaluate.py CLAS.pt --mask --latents --coordination --video  # CLAS's analyses and an MP4
 
-Every checkpoint names its algorithm and task; the algorithm's own script loads it (checking it)
-and builds its mean-action policy (`deterministic_policy`), so nothing here copies a network.
-Episodes use seeds `--seed`, `--seed + 1`, ...: the same episodes for every checkpoint and every
-force range. Success is `info["success"]` at an episode's last step. Outputs go to `--out`,
-each written atomically (a temporary file, then a rename): a file that exists is complete.
-
-- `--sweep`: for each force range (default: none and the paper's [0, 50], ..., [300, 350] N,
-  on the pot during steps 10-100), success rate and mean episode reward over `--episodes`
-  episodes per checkpoint: `sweep.csv` and `sweep.md` (the paper's table, plus rewards).
-- `--mask` (CLAS): episode reward and success with and without v_c zeroed: `mask.csv`, `mask.md`.
-- `--latents` (CLAS, lift tasks): one episode's latent actions, `latents.png` (every dimension
-  over time) and `latents.npz`, and the lagged Pearson correlation of each shared latent
-  dimension with the pot's height, corr(v_c[t], d[t + lag]) for lag in [-max_lag, max_lag]:
-  the best lag (largest |corr|) per dimension in `latent_correlation.csv`.
-- `--coordination`: one episode's commanded against achieved joint velocity, a scatter panel
-  per joint and joint-velocity arm: `coordination.png`.
-- `--video`: an MP4 of one episode (`episode.mp4`, offscreen EGL rendering).
+Each checkpoint is loaded and turned into its mean-action policy by its own algorithm script. Episodes are the
+training run's evaluation episodes: episode k resets with the script's `episode_seed(seed, 1, k)`, `seed` the run's
+own (or `--seed`), so with `--episodes` = the run's `--eval-episodes` (and its `--max-episode-steps`) a row reproduces
+the run's logged `eval/episodic_return` at the checkpoint's step; `--seed N` plays the same episodes for every
+checkpoint. Outputs go to `--out`, each written atomically.
 """
 
 import csv
@@ -39,9 +27,10 @@ import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import envs  # noqa: E402
-from plot import atomic_write  # noqa: E402  (temporary file, then rename)
+from benchmark import available_algorithms  # noqa: E402
+from plot import atomic_path, atomic_write  # noqa: E402  (temporary file, then rename)
 
-ALGORITHMS = ("sac_single", "clas_sac", "laser_sac", "sac_fulldec", "sac_sharedq")
+EVAL_STREAM = 1  # the scripts' episode_seed stream of their evaluation episodes
 
 
 @dataclass
@@ -51,25 +40,26 @@ class Args:
     env: str | None = None
     """the task the checkpoints must be for (None: the one they name)"""
     sweep: bool = False
-    """the disturbance sweep: success rate and reward per force range"""
+    """the disturbance sweep: success rate and mean episode reward per force range and checkpoint (sweep.csv, sweep.md)"""
     force_ranges: tuple[str, ...] = ()
     """force ranges for --sweep as LO,HI in N, "none" for no force (default: none and the paper's seven)"""
     mask: bool = False
-    """CLAS only: reward with and without the shared latent v_c zeroed"""
+    """CLAS only: reward and success with and without the shared latent v_c zeroed (mask.csv, mask.md)"""
     latents: bool = False
-    """CLAS only, lift tasks: latent actions over an episode and their lagged correlation with the pot's height"""
+    """CLAS only, lift tasks: one episode's latent actions (latents.png, latents.npz) and each shared dimension's
+    best-lag correlation with the pot's height (latent_correlation.csv)"""
     max_lag: int = 20
     """largest lag (control steps, both signs) of the latent-height correlation"""
     coordination: bool = False
-    """commanded against achieved joint velocity of every joint of every joint-velocity arm"""
+    """commanded against achieved joint velocity of every joint of every joint-velocity arm (coordination.png)"""
     video: bool = False
-    """an MP4 of one episode per checkpoint"""
+    """an MP4 of one episode per checkpoint (episode.mp4, offscreen EGL rendering)"""
     episodes: int = 10
     """episodes per force range and per masking setting (the paper: 10)"""
     max_episode_steps: int | None = None
     """shorter episodes than the task's 500 steps (for quick checks)"""
-    seed: int = 0
-    """seed of the first episode; episode k uses seed + k"""
+    seed: int | None = None
+    """run seed of the episodes: episode k resets with episode_seed(seed, 1, k), as in training (None: each checkpoint's)"""
     out: str = "evaluation"
     """output folder"""
     device: str = "cpu"
@@ -83,8 +73,11 @@ def load(path, env_id=None):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     algorithm = raw.get("algorithm") if isinstance(raw, dict) else None
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"{path!r} is not a checkpoint of this project (algorithm {algorithm!r}); valid: {', '.join(ALGORITHMS)}")
+    algorithms = available_algorithms()
+    if algorithm not in algorithms:
+        raise ValueError(
+            f"{path!r} is not a checkpoint of this project (algorithm {algorithm!r}); valid: {', '.join(algorithms)}"
+        )
     module = importlib.import_module(algorithm)
     return module, module.load_checkpoint(path, env_id)
 
@@ -114,8 +107,18 @@ def run_episode(policy, env, seed, frames=False):
     return trace
 
 
-def write_text(path, text):
-    atomic_write(path, lambda f: f.write(text.encode()))
+def episode_seeds(module, checkpoint, seed, episodes):
+    """Reset seeds of the training run's evaluation episodes 0..episodes-1: the algorithm script's own episode_seed
+    on its evaluation stream, for the run's seed (`seed`, or the checkpoint's own when None)."""
+    run_seed = checkpoint["args"]["seed"] if seed is None else seed
+    return [module.episode_seed(run_seed, EVAL_STREAM, k) for k in range(episodes)]
+
+
+def play(module, checkpoint, env, args, episodes=None, **policy_options):
+    """The traces of `episodes` (None: --episodes) evaluation episodes of the checkpoint's mean-action policy."""
+    policy = module.deterministic_policy(checkpoint, env, args.device, **policy_options)
+    seeds = episode_seeds(module, checkpoint, args.seed, args.episodes if episodes is None else episodes)
+    return [run_episode(policy, env, seed) for seed in seeds]
 
 
 def save_figure(fig, path):
@@ -123,17 +126,21 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-def write_table(path_stem, rows, columns):
-    """rows (list of dicts) as CSV and as a Markdown table."""
+def write_table(path_stem, rows, columns, markdown=None):
+    """rows (list of dicts) as CSV, and as a Markdown table (or the `markdown` text given)."""
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=columns)
     writer.writeheader()
     writer.writerows(rows)
-    write_text(path_stem + ".csv", buffer.getvalue())
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(f"{row[c]:.3f}" if isinstance(row[c], float) else str(row[c]) for c in columns) + " |"
-              for row in rows]
-    write_text(path_stem + ".md", "\n".join(lines) + "\n")
+    atomic_write(path_stem + ".csv", buffer.getvalue())
+    if markdown is None:
+        lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+        lines += [
+            "| " + " | ".join(f"{row[c]:.3f}" if isinstance(row[c], float) else str(row[c]) for c in columns) + " |"
+            for row in rows
+        ]
+        markdown = "\n".join(lines) + "\n"
+    atomic_write(path_stem + ".md", markdown)
 
 
 def parse_ranges(texts):
@@ -162,52 +169,67 @@ def lagged_correlation(x, y, max_lag):
     x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     lags, corrs = np.arange(-max_lag, max_lag + 1), []
     for lag in lags:
-        a, b = (x[:len(x) - lag], y[lag:]) if lag >= 0 else (x[-lag:], y[:len(y) + lag])
+        a, b = (x[: len(x) - lag], y[lag:]) if lag >= 0 else (x[-lag:], y[: len(y) + lag])
         corrs.append(np.corrcoef(a, b)[0, 1] if len(a) > 2 and a.std() > 0 and b.std() > 0 else np.nan)
     return lags, np.array(corrs)
 
 
 def sweep(loaded, labels, env_id, args, progress):
+    """Success rate and mean episode reward per force range and checkpoint: sweep.csv, and sweep.md in the paper's
+    layout (a row per force range, a column per checkpoint)."""
     rows = []
     for force_range in parse_ranges(args.force_ranges):
         env = make_env(env_id, args.max_episode_steps, force_range=force_range)
         for (module, checkpoint), label in zip(loaded, labels):
-            policy = module.deterministic_policy(checkpoint, env, args.device)
-            traces = [run_episode(policy, env, args.seed + k) for k in range(args.episodes)]
+            traces = play(module, checkpoint, env, args)
             progress.update(args.episodes)
             returns = [t["return"] for t in traces]
-            rows.append({"checkpoint": label, "force_range": range_label(force_range),
-                         "success_rate": float(np.mean([t["success"] for t in traces])),
-                         "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns))})
+            rows.append(
+                {
+                    "checkpoint": label,
+                    "force_range": range_label(force_range),
+                    "success_rate": float(np.mean([t["success"] for t in traces])),
+                    "mean_return": float(np.mean(returns)),
+                    "std_return": float(np.std(returns)),
+                }
+            )
         env.close()
-    columns = ["checkpoint", "force_range", "success_rate", "mean_return", "std_return"]
-    write_table(os.path.join(args.out, "sweep"), rows, columns)
-
-    # the paper's layout: a row per force range, a column per checkpoint
     lines = ["| force range (N) | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for force_range in dict.fromkeys(row["force_range"] for row in rows):
         cells = [next(r for r in rows if r["force_range"] == force_range and r["checkpoint"] == label) for label in labels]
-        lines.append(f"| {force_range} | " + " | ".join(f"{100 * c['success_rate']:.0f}% ({c['mean_return']:.1f})" for c in cells) + " |")
+        lines.append(
+            f"| {force_range} | "
+            + " | ".join(f"{100 * c['success_rate']:.0f}% ({c['mean_return']:.1f})" for c in cells)
+            + " |"
+        )
     lines.append(f"\nsuccess rate over {args.episodes} episodes (mean episode reward)")
-    write_text(os.path.join(args.out, "sweep.md"), "\n".join(lines) + "\n")
+    columns = ["checkpoint", "force_range", "success_rate", "mean_return", "std_return"]
+    write_table(os.path.join(args.out, "sweep"), rows, columns, markdown="\n".join(lines) + "\n")
     return rows
 
 
 def mask_ablation(module, checkpoint, label, env, args, progress):
+    """CLAS: episode reward and success with v_c as learned and zeroed."""
     rows = []
     for masked in (False, True):
-        policy = module.deterministic_policy(checkpoint, env, args.device, mask_shared_latent=masked)
-        traces = [run_episode(policy, env, args.seed + k) for k in range(args.episodes)]
+        traces = play(module, checkpoint, env, args, mask_shared_latent=masked)
         progress.update(args.episodes)
-        rows.append({"checkpoint": label, "shared_latent": "zeroed" if masked else "as learned",
-                     "mean_return": float(np.mean([t["return"] for t in traces])),
-                     "success_rate": float(np.mean([t["success"] for t in traces]))})
+        rows.append(
+            {
+                "checkpoint": label,
+                "shared_latent": "zeroed" if masked else "as learned",
+                "mean_return": float(np.mean([t["return"] for t in traces])),
+                "success_rate": float(np.mean([t["success"] for t in traces])),
+            }
+        )
     return rows
 
 
 def latent_analysis(module, checkpoint, env, args, stem):
+    """CLAS, the first evaluation episode: its latent actions (latents.png, latents.npz), and per shared dimension the
+    lag of largest |corr(v_c[t], d[t + lag])| with the pot's height d, lag in [-max_lag, max_lag]."""
     policy = module.deterministic_policy(checkpoint, env, args.device)
-    trace = run_episode(policy, env, args.seed)
+    trace = run_episode(policy, env, episode_seeds(module, checkpoint, args.seed, 1)[0])
     latent = np.array(trace["latent"])  # (steps, latent_dim)
     height = np.array([info["pot_height"] for info in trace["info"]])  # after each step, as the latent acted
     shared = policy.shared_latent
@@ -215,8 +237,12 @@ def latent_analysis(module, checkpoint, env, args, stem):
 
     fig, (ax_v, ax_h) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for k in range(latent.shape[1]):
-        ax_v.plot(latent[:, k], lw=1.2 if k in shared else 0.6, ls="-" if k in shared else ":",
-                  label=f"v_c[{list(shared).index(k)}]" if k in shared else None)
+        ax_v.plot(
+            latent[:, k],
+            lw=1.2 if k in shared else 0.6,
+            ls="-" if k in shared else ":",
+            label=f"v_c[{list(shared).index(k)}]" if k in shared else None,
+        )
     ax_v.set_ylabel("latent action (dotted: v_i)")
     ax_v.legend(fontsize=7, ncol=3)
     ax_h.plot(height, color="k")
@@ -228,8 +254,9 @@ def latent_analysis(module, checkpoint, env, args, stem):
     for j, k in enumerate(shared):
         lags, corrs = lagged_correlation(latent[:, k], height, args.max_lag)
         best = int(np.nanargmax(np.abs(corrs))) if np.isfinite(corrs).any() else 0
-        rows.append({"dimension": f"v_c[{j}]", "latent_index": int(k), "best_lag": int(lags[best]),
-                     "correlation": float(corrs[best])})
+        rows.append(
+            {"dimension": f"v_c[{j}]", "latent_index": int(k), "best_lag": int(lags[best]), "correlation": float(corrs[best])}
+        )
     return rows
 
 
@@ -242,16 +269,19 @@ def coordination_data(trace, env):
     arms = []
     for i in [i for i, c in enumerate(commanded[0]) if c is not None]:
         agent, n = layout.agents[i], len(commanded[0][i])
-        arms.append((i, np.array([c[i] for c in commanded]), np.array([obs[agent.obs][n:2 * n] for obs in after])))
+        arms.append((i, np.array([c[i] for c in commanded]), np.array([obs[agent.obs][n : 2 * n] for obs in after])))
     return arms
 
 
 def coordination_plot(module, checkpoint, env, args, path):
-    policy = module.deterministic_policy(checkpoint, env, args.device)
-    arms = coordination_data(run_episode(policy, env, args.seed), env)
+    """The first evaluation episode's commanded against achieved joint velocity: a panel per joint and arm."""
+    [trace] = play(module, checkpoint, env, args, episodes=1)
+    arms = coordination_data(trace, env)
     layout = env.unwrapped.layout
     n_joints = max(wanted.shape[1] for _, wanted, _ in arms)
-    fig, axes = plt.subplots(len(arms), n_joints, figsize=(2.4 * n_joints, 2.6 * len(arms)), squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(
+        len(arms), n_joints, figsize=(2.4 * n_joints, 2.6 * len(arms)), squeeze=False, layout="constrained"
+    )
     for row, (i, wanted, achieved) in enumerate(arms):
         agent = layout.agents[i]
         for j in range(wanted.shape[1]):
@@ -271,14 +301,15 @@ def write_video(module, checkpoint, env_id, args, path):
     import cv2  # opencv ships with robosuite
 
     env = make_env(env_id, args.max_episode_steps, render_mode="rgb_array")
-    trace = run_episode(module.deterministic_policy(checkpoint, env, args.device), env, args.seed, frames=True)
+    seed = episode_seeds(module, checkpoint, args.seed, 1)[0]
+    trace = run_episode(module.deterministic_policy(checkpoint, env, args.device), env, seed, frames=True)
     env.close()
     height, width = trace["frames"][0].shape[:2]
-    writer = cv2.VideoWriter(path + ".tmp.mp4", cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_FREQ, (width, height))
-    for frame in trace["frames"]:
-        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    writer.release()
-    os.replace(path + ".tmp.mp4", path)
+    with atomic_path(path, suffix=".tmp.mp4") as tmp:  # OpenCV picks the container from the name
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_FREQ, (width, height))
+        for frame in trace["frames"]:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        writer.release()
 
 
 def main(args: Args):
@@ -296,7 +327,9 @@ def main(args: Args):
         raise ValueError(f"the checkpoints are for different tasks {sorted(tasks)}: evaluate one task at a time")
     env_id = tasks.pop()
     if env_id not in envs.TASK_IDS and (args.sweep or args.latents or args.coordination):
-        raise ValueError(f"--sweep, --latents and --coordination need one of the project's tasks {envs.TASK_IDS}, not {env_id!r}")
+        raise ValueError(
+            f"--sweep, --latents and --coordination need one of the project's tasks {envs.TASK_IDS}, not {env_id!r}"
+        )
     for path, (module, checkpoint) in zip(args.checkpoints, loaded):
         if (args.mask or args.latents) and checkpoint["algorithm"] != "clas_sac":
             raise ValueError(f"--mask and --latents are CLAS-only: {path!r} is a {checkpoint['algorithm']} checkpoint")
@@ -320,10 +353,12 @@ def main(args: Args):
             if args.mask:
                 mask_rows += mask_ablation(module, checkpoint, label, env, args, progress)
             if args.latents:
-                correlation_rows += [{"checkpoint": label, **row} for row in latent_analysis(module, checkpoint, env, args, stem)]
+                rows = latent_analysis(module, checkpoint, env, args, stem)
+                correlation_rows += [{"checkpoint": label, **row} for row in rows]
             if args.coordination:
                 results.setdefault("coordination_panels", []).append(
-                    coordination_plot(module, checkpoint, env, args, stem + "coordination.png"))
+                    coordination_plot(module, checkpoint, env, args, stem + "coordination.png")
+                )
             if args.video:
                 write_video(module, checkpoint, env_id, args, stem + "episode.mp4")
         env.close()
@@ -331,8 +366,11 @@ def main(args: Args):
         write_table(os.path.join(args.out, "mask"), mask_rows, ["checkpoint", "shared_latent", "mean_return", "success_rate"])
         results["mask"] = mask_rows
     if args.latents:
-        write_table(os.path.join(args.out, "latent_correlation"), correlation_rows,
-                    ["checkpoint", "dimension", "latent_index", "best_lag", "correlation"])
+        write_table(
+            os.path.join(args.out, "latent_correlation"),
+            correlation_rows,
+            ["checkpoint", "dimension", "latent_index", "best_lag", "correlation"],
+        )
         results["latents"] = correlation_rows
     for name in ("sweep", "mask", "latent_correlation"):
         if os.path.exists(os.path.join(args.out, name + ".md")):

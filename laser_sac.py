@@ -1,62 +1,19 @@
 """LASER: one SAC agent over all robots, acting in a learned latent action space.
 
-The LASER baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action
-Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines": "a latent action
-space on top of a single agent controlling all robots", after LASER (Allshire et al. 2021,
-"LASER: Learning a Latent Action Space for Efficient Reinforcement Learning", arXiv:2103.15793).
-A conditional VAE over the joint action u given the full observation o, the latent action model,
-is trained on replay data with the ELBO
-
-    E_q[log p_theta(u | o, v)] - KL(q_phi(v | o, u) || p_psi(v | o))
-
-with an encoder q_phi(v | o, u), ONE decoder p_theta(u | o, v) over the whole action and a
-policy-like prior p_psi(v | o). One policy pi(v | o) on the full observation acts in latent
-space; every distribution is a tanh-squashed Gaussian. The latent model is clas_sac.py's, with
-the multi-agent structure taken out: `diff clas_sac.py laser_sac.py` shows what CLAS adds (the
-latent split into v_1..v_N and v_c, one decoder per agent on its own observation, decentralized
-policies). LASER is clas_sac.py --observability full with one decoder instead of one per agent.
-
-The first `--warmup-steps` environment steps take uniformly random actions and train only the
-latent action model, as in CLAS. Then the policy acts in latent space, the decoder maps its
-latent action to the joint action, and SAC trains the policy against a twin critic Q(o, u) on
-the original actions, and the latent model keeps training on replay data. The defaults are
-CLAS's: the latent policy regularized towards the prior (KL(pi || p)), the decoder trained by the
-ELBO alone (the actor loss reaches the policy through it); `--latent-regularizer entropy
---actor-trains-decoders` gives SAC's entropy bonus and a decoder the actor loss trains too. The replay buffer stores the original actions
-u: latent actions would go stale as the decoder changes. The SAC skeleton is sac_single.py's,
-line for line.
+The LASER baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action Spaces"
+(Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines", after LASER (Allshire et al. 2021,
+arXiv:2103.15793): CLAS's latent action model with the multi-agent structure taken out, i.e. an encoder
+q_phi(v | o, u), one decoder p_theta(u | o, v) over the whole action and a prior p_psi(v | o), trained with the
+ELBO on replay data, and one policy pi(v | o) on the full observation acting in latent space. The warm-up,
+the defaults (the latent policy regularized towards the prior, the decoder trained by the ELBO alone) and the
+critic Q(o, u) are CLAS's; `--dynamics-weight` adds LASER's latent dynamics-consistency term (default 0, as the
+CLAS paper describes LASER). Left out: LASER's offline expert data and transfer across tasks
+(docs/algorithms.md, "The baselines").
 
     python laser_sac.py --env four-arm-lift --seed 1
     python laser_sac.py --env Pendulum-v1 --warmup-steps 2000 --total-timesteps 20000   # any Box env
 
-What is kept of LASER (Allshire et al. 2021): a latent action space learned by a variational
-encoder-decoder conditioned on the state, from the agent's own online data, with RL in that
-latent space. The KL is to the learned, observation-conditioned prior p(v | o) of CLAS's ELBO
-(`--kl-weight` scales it, as a beta-VAE would), so that LASER and CLAS share one latent model.
-LASER's latent dynamics-consistency term is a flag, `--dynamics-weight` (default 0: the CLAS
-paper describes LASER without it): a network predicts the next observation from (o, v) (as
-o + f(o, v)), and its mean squared error, weighted, is added to the model's loss, so the encoder
-must also encode the action's effect. Left out: LASER's learning from offline expert data and
-its transfer across task instances; the latent space here is learned from the warm-up's uniform
-actions and the replay buffer, as CLAS's is.
-
-The latent size `--latent-dim` defaults to the joint action size: warm-up actions are
-independent uniform noise, which a smaller latent cannot reconstruct (clas_sac.py's default under
-full observability). The model works on the action rescaled to [-1, 1] (the project's tasks'
-range already; a gymnasium box may differ), and decodes back into the action box.
-
-`--num-envs N` runs N environments as in sac_single.py (one subprocess each for N > 1, each
-reset with its own episode seeds). Steps are counted per environment: an iteration takes N
-steps, then the updates their schedule asks for (--train-frequency, --gradient-steps, as in
-sac_single.py): of the latent model throughout and, after the warm-up, of SAC; the warm-up, the
-schedule and the update-to-data ratio are the same at any N.
-
-Checkpoints and resume work as in sac_single.py (see its docstring): taken at the first step at
-or after every `--save-interval` steps at which every environment ends an episode, and at the
-end, holding every module (policy, critics and targets, encoder, decoder, prior, dynamics
-model), every optimizer, the temperature, the counters (an episode counter per environment),
-the RNG states and, with `--save-buffer`, the replay buffer; `--resume` continues exactly; a
-run directory holding `INCOMPLETE` is not a finished result.
+The SAC skeleton is sac_single.py's, line for line: `diff clas_sac.py laser_sac.py` shows what CLAS adds.
 """
 
 import os
@@ -93,7 +50,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled by default"""
     torch_threads: int = 1
-    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    """CPU threads for torch (1: small networks on a shared CPU rarely gain from more; docs/speed.md)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
     wandb_project_name: str = "clas"
@@ -101,17 +58,21 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
-    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; "
+    "needs moviepy and render_mode="rgb_array")"""
     runs_dir: str = "runs"
     """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
     save_model: bool = False
-    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    """whether to write checkpoints to `{run_dir}/checkpoints` (at episode boundaries, with every network, optimizer and RNG
+    state)"""
     save_interval: int = 100_000
     """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
     save_buffer: bool = False
-    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per
+    transition)"""
     resume: str | None = None
-    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+    """path of a checkpoint to continue from; "
+    "the other flags must match the checkpoint's run, except the run-management ones"""
 
     # Algorithm specific arguments
     env: str = "dual-arm-peg-in-hole"
@@ -135,7 +96,8 @@ class Args:
     q_lr: float = 3e-4
     """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
     train_frequency: int = 1
-    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with --gradient-steps 2)"""
+    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with
+    --gradient-steps 2)"""
     gradient_steps: int = 1
     """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
     policy_frequency: int = 2
@@ -165,24 +127,40 @@ class Args:
     kl_weight: float = 1.0
     """weight of the KL term of the ELBO (1: the paper's ELBO)"""
     decoder_std: float | None = 0.1
-    """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions (KL -> 0, v ignored; README)"""
+    """fixed std of each decoder's pre-tanh Gaussian (None: learned). Learned, it collapses on the warm-up's uniform actions
+    (KL -> 0, v ignored; docs/algorithms.md)"""
     latent_regularizer: Literal["entropy", "prior"] = "prior"
-    """what the temperature weighs in the latent policy's loss: "prior", KL(pi(. | o) || p(. | o)) in closed form, the KL to the latent model's prior (SPiRL), or "entropy", log pi, SAC's own bonus (the paper's; it does not learn the toy task: README)"""
+    """what the temperature weighs in the latent policy's loss: "prior", KL(pi(. | o) || p(. | o)) in closed form, the KL to
+    the latent model's prior (SPiRL), or "entropy", log pi, SAC's own bonus (the paper's; it does not learn the toy task:
+    README)"""
     target_kl: float = 0.5
     """with --latent-regularizer prior: the temperature's target for KL(pi || p), nats per latent dimension"""
     actor_trains_decoders: bool = False
-    """whether the actor loss also trains the decoder, through the decoded action (as in CLAS's paper: "the policy updates also affect the decoder"; README); off, the ELBO alone trains it"""
+    """whether the actor loss also trains the decoder, through the decoded action (as in CLAS's paper: "the policy updates also
+    affect the decoder"; README); off, the ELBO alone trains it"""
     dynamics_weight: float = 0.0
-    """weight of LASER's latent dynamics term, the MSE of o' predicted from (o, v) (0: off, no dynamics model; Allshire et al. 2021 use it)"""
+    """weight of LASER's latent dynamics term, the MSE of o' predicted from (o, v) (0: off, no dynamics model; Allshire et al.
+    2021 use it)"""
     save_latents: bool = False
     """write the first evaluation episode's observations, latent and decoded actions to `{run_dir}/latents/step_{N}.npz`"""
 
 
 # Flags that may differ between a run and its resumption: they do not change the numbers.
 RESUME_MAY_CHANGE = {
-    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
-    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
-    "total_timesteps", "save_latents",
+    "exp_name",
+    "cuda",
+    "torch_threads",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "runs_dir",
+    "save_model",
+    "save_interval",
+    "save_buffer",
+    "resume",
+    "total_timesteps",
+    "save_latents",
 }
 
 
@@ -206,7 +184,10 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
             env.action_space.seed(seed)
             return env
         except Exception as error:
-            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            warnings.warn(
+                f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: "
+                f"{error}); continuing without video"
+            )
             if env is not None:
                 env.close()
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
@@ -233,9 +214,12 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
     `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
     Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
     --policy-frequency and --target-network-frequency count these numbers."""
-    return [(step, (step // train_frequency - 1) * gradient_steps + g)
-            for step in range(first_step, last_step + 1) if step % train_frequency == 0
-            for g in range(1, gradient_steps + 1)]
+    return [
+        (step, (step // train_frequency - 1) * gradient_steps + g)
+        for step in range(first_step, last_step + 1)
+        if step % train_frequency == 0
+        for g in range(1, gradient_steps + 1)
+    ]
 
 
 def episode_seed(seed, stream, episode):
@@ -282,8 +266,9 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # soft clamp (SpinUp, D. Yarats)
         return mean, log_std
 
-    def get_action(self, x):
-        """(sampled latent action, its log-probability, mean latent action); the sample is reparameterised."""
+    def get_action(self, x, kl_to=None):
+        """(sampled latent action, its log-probability, mean latent action); the sample is reparameterised.
+        `kl_to` (LatentActionModel.prior_kl): return KL(pi || p) in place of the log-probability."""
         mean, log_std = self(x)
         std = log_std.exp()
         x_t = mean + std * torch.randn(mean.shape, device=mean.device)  # reparameterization
@@ -292,6 +277,8 @@ class Actor(nn.Module):
         # validate_args=False: the checks would read the arguments back from the device, a sync per call
         log_prob = torch.distributions.Normal(mean, std, validate_args=False).log_prob(x_t) - torch.log(1 - y_t.pow(2) + 1e-6)
         log_prob = log_prob.sum(1, keepdim=True)
+        if kl_to is not None:  # one forward pass of the policy serves the sample and the KL
+            log_prob = kl_to(x, mean, log_std)
         return y_t, log_prob, torch.tanh(mean)
 
     def get_mean_action(self, x):
@@ -348,8 +335,9 @@ class LatentActionModel(nn.Module):
     o' = o + f(o, v), three hidden layers. It models the action rescaled from its box to [-1, 1].
     """
 
-    def __init__(self, obs_dim, action_space, latent_dim, hidden_dim=256, prior_hidden_dim=256, dynamics=False,
-                 decoder_std=None):
+    def __init__(
+        self, obs_dim, action_space, latent_dim, hidden_dim=256, prior_hidden_dim=256, dynamics=False, decoder_std=None
+    ):
         super().__init__()
         self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
         act_dim = int(np.prod(action_space.shape))
@@ -444,9 +432,13 @@ class ReplayBuffer:
     def state_dict(self):
         n = self.size
         return {
-            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
-            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
-            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+            "pos": self.pos,
+            "full": self.full,
+            "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(),
+            "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(),
+            "terminations": self.terminations[:n].cpu(),
         }
 
     def load_state_dict(self, state):
@@ -487,7 +479,8 @@ def polyak_update(online, target, tau):
 
 
 def elbo_loss(reconstruction, kl, kl_weight):
-    """The negative ELBO (paper eq. elbo_posg), batch mean: -(E_q[log p(u | o, v)] - kl_weight * KL(q(v | o, u) || p(v | o)))."""
+    """The negative ELBO (paper eq. elbo_posg), batch mean: "
+    "-(E_q[log p(u | o, v)] - kl_weight * KL(q(v | o, u) || p(v | o)))."""
     return -(reconstruction - kl_weight * kl).mean()
 
 
@@ -587,9 +580,18 @@ def deterministic_policy(checkpoint, env, device="cpu"):
     args = checkpoint["args"]
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     latent_dim = args["latent_dim"] or act_dim
-    policy, model = Actor(obs_dim, latent_dim, args["hidden_dim"]).to(device), LatentActionModel(
-        obs_dim, env.action_space, latent_dim, args["model_hidden_dim"], args["hidden_dim"], args["dynamics_weight"] > 0,
-        args["decoder_std"]).to(device)
+    policy, model = (
+        Actor(obs_dim, latent_dim, args["hidden_dim"]).to(device),
+        LatentActionModel(
+            obs_dim,
+            env.action_space,
+            latent_dim,
+            args["model_hidden_dim"],
+            args["hidden_dim"],
+            args["dynamics_weight"] > 0,
+            args["decoder_std"],
+        ).to(device),
+    )
     policy.load_state_dict(checkpoint["policy"])
     model.load_state_dict(checkpoint["model"])
 
@@ -620,8 +622,21 @@ def check_args(args):
         raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
-    for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads",
-                 "num_envs", "model_hidden_dim", "latent_dim", "decoder_std", "target_kl"):
+    for name in (
+        "train_frequency",
+        "gradient_steps",
+        "policy_frequency",
+        "target_network_frequency",
+        "hidden_dim",
+        "eval_episodes",
+        "save_interval",
+        "torch_threads",
+        "num_envs",
+        "model_hidden_dim",
+        "latent_dim",
+        "decoder_std",
+        "target_kl",
+    ):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -639,7 +654,8 @@ def check_args(args):
         raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
     if args.kl_weight < 0 or args.dynamics_weight < 0 or args.model_lr <= 0:
         raise ValueError(
-            f"need --kl-weight >= 0, --dynamics-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.dynamics_weight}, {args.model_lr}"
+            f"need --kl-weight >= 0, --dynamics-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.dynamics_weight}, "
+            f"{args.model_lr}"
         )
 
 
@@ -650,7 +666,9 @@ def save_checkpoint(path, checkpoint):
         if isinstance(part, dict):
             for key, value in part.items():
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
-                    raise FloatingPointError(f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)")
+                    raise FloatingPointError(
+                        f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)"
+                    )
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
@@ -676,7 +694,9 @@ def load_checkpoint(path, env_id=None, device="cpu"):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
-        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+        raise ValueError(
+            f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}"
+        )
     if checkpoint["algorithm"] != ALGORITHM:
         raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
     if checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -719,7 +739,9 @@ def main(args: Args) -> str:
         for name, before in (("latent_regularizer", "entropy"), ("actor_trains_decoders", True)):  # flags added later:
             checkpoint["args"].setdefault(name, before)  # a checkpoint without one ran as the flag's value `before`
         changed = {
-            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+            k: (v, getattr(args, k))
+            for k, v in checkpoint["args"].items()
+            if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
         }
         if changed:
             raise ValueError(
@@ -749,17 +771,29 @@ def main(args: Args) -> str:
     # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
     env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
     if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+        raise ValueError(
+            f"--env {args.env!r}: "
+            f"only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}"
+        )
     if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
-        raise ValueError(f"--env {args.env!r}: LASER needs a bounded action box (uniform warm-up, tanh decoder), got {env.action_space}")
+        raise ValueError(
+            f"--env {args.env!r}: LASER needs a bounded action box (uniform warm-up, tanh decoder), got {env.action_space}"
+        )
     vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
 
     # LASER: one latent policy on the full observation, the latent action model; critics on the original actions
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     latent_dim = args.latent_dim or act_dim
     policy = Actor(obs_dim, latent_dim, args.hidden_dim).to(device)
-    model = LatentActionModel(obs_dim, env.action_space, latent_dim, args.model_hidden_dim, args.hidden_dim, args.dynamics_weight > 0,
-                              args.decoder_std).to(device)
+    model = LatentActionModel(
+        obs_dim,
+        env.action_space,
+        latent_dim,
+        args.model_hidden_dim,
+        args.hidden_dim,
+        args.dynamics_weight > 0,
+        args.decoder_std,
+    ).to(device)
     qf1 = SoftQNetwork(env, args.hidden_dim).to(device)
     qf2 = SoftQNetwork(env, args.hidden_dim).to(device)
     qf1_target = SoftQNetwork(env, args.hidden_dim).to(device)
@@ -784,15 +818,24 @@ def main(args: Args) -> str:
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((1,), args.alpha, device=device)
+    kl_to = model.prior_kl if args.latent_regularizer == "prior" else None  # what the temperature weighs, see Args
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # stores u, not v: latent actions would go stale
 
     global_step = 0  # environment steps taken, in all environments together
     episodes = [0] * args.num_envs  # index of each environment's current episode among its own
     if checkpoint is not None:
-        for name, module in [("policy", policy), ("model", model), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target),
-                             ("qf2_target", qf2_target), ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer),
-                             ("model_optimizer", model_optimizer)]:
+        for name, module in [
+            ("policy", policy),
+            ("model", model),
+            ("qf1", qf1),
+            ("qf2", qf2),
+            ("qf1_target", qf1_target),
+            ("qf2_target", qf2_target),
+            ("actor_optimizer", actor_optimizer),
+            ("q_optimizer", q_optimizer),
+            ("model_optimizer", model_optimizer),
+        ]:
             module.load_state_dict(checkpoint[name])
         if args.autotune:
             with torch.no_grad():
@@ -803,7 +846,9 @@ def main(args: Args) -> str:
         if checkpoint["buffer"] is not None:
             rb.load_state_dict(checkpoint["buffer"])
         else:
-            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+            warnings.warn(
+                f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume"
+            )
         if not checkpoint["episode_boundary"]:
             warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
         run_name = checkpoint["run_name"]
@@ -817,8 +862,12 @@ def main(args: Args) -> str:
         f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
     if args.track:
         wandb.init(
-            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-            config=vars(args), name=run_name, save_code=True,
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
         )
     # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
     writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
@@ -874,7 +923,9 @@ def main(args: Args) -> str:
         # ALGO LOGIC: training: --gradient-steps updates after every --train-frequency-th step, those of this
         # iteration's N steps in order. The latent action model trains at every update, warm-up included,
         # once the buffer holds a batch.
-        for step, update_step in scheduled_updates(global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps):
+        for step, update_step in scheduled_updates(
+            global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps
+        ):
             if not rb.full and rb.size - (global_step - step) < args.batch_size:  # the size after step's row
                 continue
             data = rb.sample(args.batch_size)
@@ -903,15 +954,15 @@ def main(args: Args) -> str:
             if step <= args.warmup_steps:
                 continue
             with torch.no_grad():
-                next_latents, next_log_pi, _ = policy.get_action(data.next_observations)
-                if args.latent_regularizer == "prior":  # the soft value's bonus: -KL to the prior, not the entropy
-                    next_log_pi = model.prior_kl(data.next_observations, *policy(data.next_observations))
+                # with --latent-regularizer prior the soft value's bonus is -KL to the prior, not the entropy
+                next_latents, next_log_pi, _ = policy.get_action(data.next_observations, kl_to=kl_to)
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
                 # soft Bellman backup (Haarnoja et al. 2018, eq. 3), with the latent policy's entropy
-                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
-                                                   next_log_pi, alpha, args.gamma)
+                next_q_value = soft_bellman_target(
+                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_log_pi, alpha, args.gamma
+                )
 
             qf1_a_values = qf1(data.observations, data.actions).view(-1)
             qf2_a_values = qf2(data.observations, data.actions).view(-1)
@@ -929,9 +980,8 @@ def main(args: Args) -> str:
                 qf2.requires_grad_(False)
                 model.decoder.requires_grad_(args.actor_trains_decoders)  # off: dQ/dv still flows through it
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
-                    latents, log_pi, _ = policy.get_action(data.observations)
-                    if args.latent_regularizer == "prior":  # SPiRL: stay near where the decoder was trained
-                        log_pi = model.prior_kl(data.observations, *policy(data.observations))
+                    # with --latent-regularizer prior, SPiRL's KL: stay near where the decoder was trained
+                    latents, log_pi, _ = policy.get_action(data.observations, kl_to=kl_to)
                     pi = model.decode_mean(data.observations, latents)  # differentiable: the decoder learns too
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
@@ -978,8 +1028,14 @@ def main(args: Args) -> str:
 
         if eval_env is not None and global_step % args.eval_frequency < args.num_envs:
             eval_return, success_rate, trace = evaluate(
-                policy, model, eval_env, args.eval_episodes, args.seed, device,
-                video_name=f"eval-step-{global_step}", record=True,
+                policy,
+                model,
+                eval_env,
+                args.eval_episodes,
+                args.seed,
+                device,
+                video_name=f"eval-step-{global_step}",
+                record=True,
             )
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             if success_rate is not None:
@@ -991,29 +1047,32 @@ def main(args: Args) -> str:
         # checkpoint at the first step at or after each save interval at which every environment's
         # episode ends (exact resume), and at the end
         if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
-            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
-                "algorithm": ALGORITHM,
-                "format": CHECKPOINT_FORMAT,
-                "env_id": args.env,
-                "args": asdict(args),
-                "run_name": run_name,
-                "global_step": global_step,
-                "episodes": episodes,
-                "episode_boundary": bool(dones.all()),
-                "policy": policy.state_dict(),
-                "model": model.state_dict(),
-                "qf1": qf1.state_dict(),
-                "qf2": qf2.state_dict(),
-                "qf1_target": qf1_target.state_dict(),
-                "qf2_target": qf2_target.state_dict(),
-                "actor_optimizer": actor_optimizer.state_dict(),
-                "q_optimizer": q_optimizer.state_dict(),
-                "model_optimizer": model_optimizer.state_dict(),
-                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
-                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                "rng": get_rng_state(vec_env),
-                "buffer": rb.state_dict() if args.save_buffer else None,
-            })
+            save_checkpoint(
+                os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"),
+                {
+                    "algorithm": ALGORITHM,
+                    "format": CHECKPOINT_FORMAT,
+                    "env_id": args.env,
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "episodes": episodes,
+                    "episode_boundary": bool(dones.all()),
+                    "policy": policy.state_dict(),
+                    "model": model.state_dict(),
+                    "qf1": qf1.state_dict(),
+                    "qf2": qf2.state_dict(),
+                    "qf1_target": qf1_target.state_dict(),
+                    "qf2_target": qf2_target.state_dict(),
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "q_optimizer": q_optimizer.state_dict(),
+                    "model_optimizer": model_optimizer.state_dict(),
+                    "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                    "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                    "rng": get_rng_state(vec_env),
+                    "buffer": rb.state_dict() if args.save_buffer else None,
+                },
+            )
             next_save = (global_step // args.save_interval + 1) * args.save_interval
         progress.update(args.num_envs)
 

@@ -7,50 +7,13 @@
     python plot.py results/robosuite-benchmark --per-seed --at-steps 50000 100000 --window 12500 \
         --reference ../shared/reference/robosuite-benchmark-sac-TwoArmPegInHole-PandaPanda-OSC_POSE.csv
 
-Every run directory `{env}__{exp_name}__{seed}__{time}` (as the algorithm scripts name them) is
-one seed of the line (task = env, algorithm = exp_name). Directories that hold a file
-`INCOMPLETE` (crashed, interrupted or still running) are skipped unless
-`--include-incomplete`; directories whose names do not parse are skipped and listed (those
-without any event file, such as benchmark.py's `logs/`, silently).
-
-CSV curves. `--export-csv TEMPLATE` writes each run's evaluation curve (`eval/episodic_return`,
-`eval/success_rate`) to `TEMPLATE.format(task=..., algo=..., seed=...)` with columns
-`step,episodic_return,success_rate` (success_rate empty where the run did not log it). A
-RUNS_DIR holding such files, `{algo}_seed{k}.csv` (in it or one folder down; the task is the
-name of their folder), is read instead of event files: the figures and tables can be redrawn
-from the CSVs alone (`--key` eval/episodic_return or eval/success_rate).
-
-A reference curve (`--reference CSV`, columns `--reference-columns` step, seed, value; defaults
-those of shared/reference/'s robosuite benchmark file) is drawn in every panel (or the one
-`--reference-task` names): its mean over its seeds and the band from their min to max.
-`--per-seed` also draws every seed's own line. `--at-steps T ...` writes `{out}_at_steps.md`:
-per curve (and the reference) each seed's mean over the window (T - `--window`, T] and the mean
-over seeds (with the seeds' range), at each T.
-
-Aligning seeds (`--align`). A mean over seeds needs the seeds' values at the same steps:
-- `common`: only the steps that every seed of the (task, algorithm) logged. Right for keys
-  logged at a fixed interval (`eval/*` every `--eval-frequency` steps); a seed that ran longer
-  is cut to the shortest one.
-- `interp`: each seed is linearly interpolated onto `--grid-points` evenly spaced steps over
-  the range that all seeds cover (no extrapolation). Right for keys logged at irregular steps
-  (`charts/episodic_return` at episode ends, when episodes can terminate early).
-- `auto` (default): `common` when inside that shared range every seed logged exactly the
-  common steps, `interp` otherwise.
-`--smooth N` first replaces each seed's series by its trailing moving average over N logged
-points (fewer at the start), so a smoothed curve at step t uses no value logged after t.
-Smoothing and alignment apply to the figure and to the summary alike.
-
-Spread over seeds: population standard deviation (numpy's default, ddof=0), the convention of
-rl-baselines3-zoo's tables; with 3 seeds the sample std (ddof=1) would be sqrt(3/2) = 1.22x
-larger. `--spread minmax` draws the band between the seeds' min and max instead.
-
-Summary (printed as Markdown, also written to `{out}_summary.md` and `{out}_summary.csv`), per
-task and algorithm: the number of seeds; final = mean and std at the last aligned step;
-best = the maximum over steps of the across-seed mean, with the std at that step. The figure
-goes to `{out}.png` and `{out}.pdf`. Each file is written to a temporary file in its folder and
-renamed, so a reader never sees half a figure.
+Every run directory `{env}__{exp_name}__{seed}__{time}` (as the scripts name them) is one seed of the line (task,
+algorithm); those holding `INCOMPLETE` are skipped unless `--include-incomplete`. A folder of `{algo}_seed{k}.csv`
+files (`--export-csv`'s output) is read instead of event files. Writes `{out}.png`, `{out}.pdf`, `{out}_summary.md`
+and `{out}_summary.csv`, each atomically.
 """
 
+import contextlib
 import csv
 import io
 import os
@@ -67,7 +30,7 @@ import tyro
 from matplotlib.ticker import EngFormatter, MaxNLocator
 from tensorboard.backend.event_processing import event_accumulator
 
-DDOF = 0  # population std over seeds (see the module docstring)
+DDOF = 0  # population std over seeds, the convention of rl-baselines3-zoo's tables
 
 
 @dataclass
@@ -79,7 +42,8 @@ class Args:
     spread: Literal["std", "minmax"] = "std"
     """the band around each mean: +-1 std over seeds (ddof=0), or the seeds' min to max"""
     align: Literal["auto", "common", "interp"] = "auto"
-    """how seeds are put on the same steps: steps common to all seeds, interpolation onto a grid, or auto (see the docstring)"""
+    """how seeds are put on the same steps: the steps all seeds logged, interpolation onto a grid, or auto (common if
+    the seeds logged the same steps over their shared range, else interp)"""
     smooth: int = 1
     """trailing moving average over this many logged points of each seed, before aligning (1: none)"""
     grid_points: int = 200
@@ -156,20 +120,19 @@ def has_event_file(path):
     return any(name.startswith("events.out.tfevents") for name in os.listdir(path))
 
 
-def read_scalars(path, key):
-    """(all scalar keys, steps, values) of one run, read by TensorBoard's own reader.
-
-    The reader applies the purges a resumed run asks for; if a step still occurs twice, the
-    last value logged wins.
-    """
+def read_scalars(path):
+    """{tag: [ScalarEvent(wall_time, step, value), ...] in logged order} of one run directory, read by TensorBoard's
+    own reader, which applies the purges a resumed run asks for. The tools and the tests read runs with it."""
     accumulator = event_accumulator.EventAccumulator(path, size_guidance={event_accumulator.SCALARS: 0})
     accumulator.Reload()
-    keys = sorted(accumulator.Tags()["scalars"])
-    if key not in keys:
-        return keys, None, None
-    by_step = {event.step: event.value for event in accumulator.Scalars(key)}
+    return {tag: accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]}
+
+
+def series(events):
+    """(steps, values) of one tag's events, sorted by step; if a step still occurs twice, the last value logged wins."""
+    by_step = {event.step: event.value for event in events}
     steps = np.array(sorted(by_step), dtype=np.int64)
-    return keys, steps, np.array([by_step[s] for s in steps], dtype=np.float64)
+    return steps, np.array([by_step[s] for s in steps], dtype=np.float64)
 
 
 def load_runs(runs_dir, key, include_incomplete=False):
@@ -196,8 +159,9 @@ def load_runs(runs_dir, key, include_incomplete=False):
         if not has_event_file(path):
             skipped.append(f"{name}: no TensorBoard event file")
             continue
-        keys, steps, values = read_scalars(path, key)
-        runs.append(Run(*parsed, path=path, keys=keys, steps=steps, values=values))
+        scalars = read_scalars(path)
+        steps, values = series(scalars[key]) if key in scalars else (None, None)
+        runs.append(Run(*parsed, path=path, keys=sorted(scalars), steps=steps, values=values))
     return runs, skipped
 
 
@@ -229,7 +193,8 @@ def load_csv_runs(runs_dir, key):
                 points = [(int(r["step"]), float(r[columns[key]])) for r in rows if r[columns[key]] != ""]
                 steps = np.array([p[0] for p in points], dtype=np.int64)
                 values = np.array([p[1] for p in points], dtype=np.float64)
-            runs.append(Run(os.path.basename(os.path.abspath(folder)), *parsed, path=path, keys=keys, steps=steps, values=values))
+            task = os.path.basename(os.path.abspath(folder))
+            runs.append(Run(task, *parsed, path=path, keys=keys, steps=steps, values=values))
     return runs
 
 
@@ -237,18 +202,19 @@ def export_csv(runs, template):
     """Write each run's evaluation curve to `template` filled with its task, algo and seed; returns the paths."""
     paths = []
     for run in runs:
-        _, steps, returns = read_scalars(run.path, "eval/episodic_return")
-        if steps is None:
+        scalars = read_scalars(run.path)
+        if "eval/episodic_return" not in scalars:
             continue
-        _, success_steps, successes = read_scalars(run.path, "eval/success_rate")
-        success = dict(zip(success_steps.tolist(), successes.tolist())) if success_steps is not None else {}
+        steps, returns = series(scalars["eval/episodic_return"])
+        success_steps, successes = series(scalars.get("eval/success_rate", []))
+        success = dict(zip(success_steps.tolist(), successes.tolist()))
         buffer = io.StringIO()
         writer = csv.writer(buffer, lineterminator="\n")
         writer.writerow(["step", *EXPORT_COLUMNS])
         for step, value in zip(steps.tolist(), returns.tolist()):
             writer.writerow([step, f"{value:.6g}", "" if step not in success else f"{success[step]:.6g}"])
         path = template.format(task=run.task, algo=run.algo, seed=run.seed)
-        atomic_write(path, lambda f, text=buffer.getvalue(): f.write(text.encode()))
+        atomic_write(path, buffer.getvalue())
         paths.append(path)
     return paths
 
@@ -264,8 +230,10 @@ def load_reference(path, columns):
         series = {}
         for row in reader:
             series.setdefault(row[seed_column], []).append((int(float(row[step_column])), float(row[value_column])))
-    return {seed: (np.array([p[0] for p in sorted(points)]), np.array([p[1] for p in sorted(points)]))
-            for seed, points in series.items()}
+    return {
+        seed: (np.array([p[0] for p in sorted(points)]), np.array([p[1] for p in sorted(points)]))
+        for seed, points in series.items()
+    }
 
 
 def window_mean(steps, values, at, window):
@@ -284,8 +252,12 @@ def at_steps_table(curves, runs, reference, at_steps, window, label):
         lines_of[label] = reference
     what = f"mean over ({'T - ' + str(window) if window else 'T'}, T]" if window else "the value logged at T"
     header = ["curve", "seed", *(str(t) for t in at_steps)]
-    out = [f"Each seed: {what}; then the mean over seeds (min to max).", "",
-           "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out = [
+        f"Each seed: {what}; then the mean over seeds (min to max).",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
     for name, seeds in lines_of.items():
         table = {seed: [window_mean(st, v, t, window) for t in at_steps] for seed, (st, v) in sorted(seeds.items())}
         for seed, row in table.items():
@@ -311,7 +283,9 @@ def smooth_values(values, n):
 def align_seeds(series, align="auto", grid_points=200):
     """Put seeds' (steps, values) on shared steps: returns (steps, values (n_seeds, n_steps), align used).
 
-    Returns None when the seeds share no step (common) or no range of steps (interp).
+    `common`: the steps every seed logged; `interp`: linear interpolation onto `grid_points` evenly spaced steps
+    over the range all seeds cover; `auto`: common when inside that range every seed logged exactly the common
+    steps, else interp. Returns None when the seeds share no step (common) or no range of steps (interp).
     """
     low = max(steps[0] for steps, _ in series)
     high = min(steps[-1] for steps, _ in series)
@@ -353,17 +327,26 @@ def aggregate(runs, align="auto", smooth=1, grid_points=200):
 
 
 def summary_table(curves):
-    """One row per (task, algorithm): seeds, final and best mean +- std over seeds (see the docstring)."""
+    """One row per (task, algorithm): seeds; final = mean and std at the last aligned step; best = the maximum over
+    steps of the across-seed mean, with the std at that step."""
     rows = []
     for (task, algo), curve in sorted(curves.items()):
         mean, std = curve.mean, curve.std
         best = int(np.argmax(mean))  # the first step where the mean peaks
-        rows.append({
-            "task": task, "algorithm": algo, "seeds": len(curve.seeds),
-            "final_step": int(curve.steps[-1]), "final_mean": float(mean[-1]), "final_std": float(std[-1]),
-            "best_step": int(curve.steps[best]), "best_mean": float(mean[best]), "best_std": float(std[best]),
-            "align": curve.align,
-        })
+        rows.append(
+            {
+                "task": task,
+                "algorithm": algo,
+                "seeds": len(curve.seeds),
+                "final_step": int(curve.steps[-1]),
+                "final_mean": float(mean[-1]),
+                "final_std": float(std[-1]),
+                "best_step": int(curve.steps[best]),
+                "best_mean": float(mean[best]),
+                "best_std": float(std[best]),
+                "align": curve.align,
+            }
+        )
     return rows
 
 
@@ -390,19 +373,31 @@ def format_csv(rows):
     return buffer.getvalue()
 
 
-def atomic_write(path, write):
-    """Call write(binary file) on a temporary file next to `path`, then rename it onto `path`."""
+@contextlib.contextmanager
+def atomic_path(path, suffix=".tmp"):
+    """A temporary file's path next to `path`, renamed onto `path` when the block ends (removed if it raises), so a
+    reader never sees half a file. `suffix`: for writers that pick the format from the name (OpenCV's video)."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
+        yield tmp
         os.chmod(tmp, 0o644)  # mkstemp makes it private; a figure is meant to be shared
         os.replace(tmp, path)
     except BaseException:
-        os.unlink(tmp)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
         raise
+
+
+def atomic_write(path, data):
+    """Write `data` (text, bytes, or a function of the open binary file) to `path` atomically (atomic_path)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        if callable(data):
+            data(f)
+        else:
+            f.write(data.encode() if isinstance(data, str) else data)
 
 
 def parse_hlines(texts):
@@ -415,13 +410,23 @@ def parse_hlines(texts):
         except ValueError:
             number = None
         if not sep or not label or number is None:
-            raise SystemExit(f"plot.py: bad --hline {text!r}: expected LABEL=VALUE, e.g. \"uniform random actions=195.6\"")
+            raise SystemExit(f'plot.py: bad --hline {text!r}: expected LABEL=VALUE, e.g. "uniform random actions=195.6"')
         lines.append((label, number))
     return lines
 
 
-def plot(curves, key, out, spread="std", reference=None, reference_label="reference", reference_task=None, per_seed=False,
-         max_step=None, hlines=()):
+def plot(
+    curves,
+    key,
+    out,
+    spread="std",
+    reference=None,
+    reference_label="reference",
+    reference_task=None,
+    per_seed=False,
+    max_step=None,
+    hlines=(),
+):
     """Draw one panel per task (side by side), one line per algorithm; write `{out}.png` and `{out}.pdf`.
     `reference`: {seed: (steps, values)}, drawn as its mean over seeds with a min-max band.
     `hlines`: [(label, value)], horizontal lines in every panel.
@@ -452,12 +457,18 @@ def plot(curves, key, out, spread="std", reference=None, reference_label="refere
                 for row in curve.values:
                     ax.plot(curve.steps, row, color=colors[algo], linewidth=0.6, alpha=0.6)
         if reference is not None and reference_task in (None, task):
-            aligned = align_seeds([(st[st <= max_step], v[st <= max_step]) if max_step else (st, v)
-                                   for st, v in reference.values()])
+            aligned = align_seeds(
+                [(st[st <= max_step], v[st <= max_step]) if max_step else (st, v) for st, v in reference.values()]
+            )
             if aligned is not None:
                 steps, values, _ = aligned
-                ax.plot(steps, values.mean(axis=0), color="0.3", linestyle="--",
-                        label=f"{reference_label} ({len(reference)} seeds, min-max)")
+                ax.plot(
+                    steps,
+                    values.mean(axis=0),
+                    color="0.3",
+                    linestyle="--",
+                    label=f"{reference_label} ({len(reference)} seeds, min-max)",
+                )
                 ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color="0.5", alpha=0.2, linewidth=0)
         for k, (label, value) in enumerate(hlines):
             ax.axhline(value, color=f"{0.2 + 0.25 * (k % 3):.2f}", linestyle=":", linewidth=1, label=label)
@@ -509,16 +520,28 @@ def main(args):
     hlines = parse_hlines(args.hline)
     out = args.out or os.path.join(args.runs_dir, "rewards")
     reference = load_reference(args.reference, args.reference_columns) if args.reference else None
-    plt.close(plot(curves, args.key, out, args.spread, reference, args.reference_label, args.reference_task, args.per_seed,
-                   args.max_step, hlines))
+    plt.close(
+        plot(
+            curves,
+            args.key,
+            out,
+            args.spread,
+            reference,
+            args.reference_label,
+            args.reference_task,
+            args.per_seed,
+            args.max_step,
+            hlines,
+        )
+    )
     if args.at_steps:
         table = at_steps_table(curves, runs, reference, args.at_steps, args.window, args.reference_label)
-        atomic_write(f"{out}_at_steps.md", lambda f: f.write(table.encode()))
+        atomic_write(f"{out}_at_steps.md", table)
         print(table)
     rows = summary_table(curves)
     markdown = format_markdown(rows, args.key)
-    atomic_write(f"{out}_summary.md", lambda f: f.write(markdown.encode()))
-    atomic_write(f"{out}_summary.csv", lambda f: f.write(format_csv(rows).encode()))
+    atomic_write(f"{out}_summary.md", markdown)
+    atomic_write(f"{out}_summary.csv", format_csv(rows))
     print(markdown)
     print(f"wrote {out}.png, {out}.pdf, {out}_summary.md, {out}_summary.csv")
     return rows

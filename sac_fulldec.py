@@ -1,35 +1,17 @@
 """FULL_DEC: one independent SAC agent per robot, trained only on what it sees at execution.
 
-The FULL_DEC baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent
-Action Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines": "all
-agents trained with the exact observations and actions they will have access to during
-execution. The agents are not provided with a communication channel." Agent i is a complete
-Soft Actor-Critic learner (Haarnoja et al. 2018, arXiv:1812.05905) of its own: a policy
-pi_i(u_i | o_i, o_c), twin soft Q-functions Q_i(o_i, o_c, u_i) with their Polyak-averaged
-targets, and a temperature with target entropy -|u_i|. The reward is the shared team reward;
-an agent never sees another agent's observation o_j or action u_j, neither when acting nor when
-training (its critic is on its own action only, so the others are part of its environment).
-The layout of the task (`env.unwrapped.layout`, envs.Layout) says which slices are o_i, o_c
-and u_i, so any of envs.TASK_IDS works, the asymmetric one included.
+The FULL_DEC baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action Spaces"
+(Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines": agent i is a complete SAC learner with
+a policy pi_i(u_i | o_i, o_c), twin critics Q_i(o_i, o_c, u_i), their targets and a temperature (target entropy
+-|u_i|), on the team's reward. No agent sees another's observation or action, acting or training. The N
+learners share one buffer of flat transitions, each reading its own slices, and are trained by one loss that
+is the sum of their own with one Adam: no term mixes agents, so this is N independent SAC updates
+(docs/algorithms.md, "The baselines"). `env.unwrapped.layout` names the slices o_i, o_c and u_i.
 
     python sac_fulldec.py --env four-arm-lift --seed 1
 
-The N learners run in one process on one replay buffer of flat transitions (o, u, r, o'): each
-reads only its own slices of it, which is the data it would have stored alone (all agents take
-their steps together). The per-agent modules are held in ModuleLists and trained by one loss
-that is the SUM of the agents' own losses, with one Adam over all agents' parameters: no term
-mixes two agents, so agent i's gradient is exactly that of its own loss, and Adam's state is
-per parameter, which makes this N independent SAC updates in one backward pass
-(tests/test_sac_fulldec.py checks both). The logged losses are means over the agents;
-`losses/alpha_agent{i}` are the agents' temperatures.
-
-The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py sac_fulldec.py` shows
-the method. `--num-envs`, checkpoints and resume work as there (see its docstring): an
-iteration takes one step in each environment and makes as many updates; checkpoints are taken
-at the first step after every `--save-interval` steps at which every environment's episode
-ends, and at the end, holding every agent's actor, critics and targets, the optimizers, the
-temperatures, the counters, the RNG states and, with `--save-buffer`, the replay buffer;
-`--resume` continues exactly; a run directory holding `INCOMPLETE` is not a finished result.
+The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py sac_fulldec.py` shows the method.
+The logged losses are means over the agents; `losses/alpha_agent{i}` are the agents' temperatures.
 """
 
 import os
@@ -66,7 +48,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled by default"""
     torch_threads: int = 1
-    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    """CPU threads for torch (1: small networks on a shared CPU rarely gain from more; docs/speed.md)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
     wandb_project_name: str = "clas"
@@ -74,17 +56,21 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
-    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; "
+    "needs moviepy and render_mode="rgb_array")"""
     runs_dir: str = "runs"
     """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
     save_model: bool = False
-    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    """whether to write checkpoints to `{run_dir}/checkpoints` (at episode boundaries, with every network, optimizer and RNG
+    state)"""
     save_interval: int = 100_000
     """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
     save_buffer: bool = False
-    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per
+    transition)"""
     resume: str | None = None
-    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+    """path of a checkpoint to continue from; "
+    "the other flags must match the checkpoint's run, except the run-management ones"""
 
     # Algorithm specific arguments
     env: str = "dual-arm-peg-in-hole"
@@ -108,7 +94,8 @@ class Args:
     q_lr: float = 3e-4
     """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
     train_frequency: int = 1
-    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with --gradient-steps 2)"""
+    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with
+    --gradient-steps 2)"""
     gradient_steps: int = 1
     """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
     policy_frequency: int = 2
@@ -120,7 +107,8 @@ class Args:
     autotune: bool = True
     """automatic tuning of the entropy coefficients, one per agent, target entropy -|u_i| (Haarnoja et al. 2018, Sec. 5)"""
     hidden_dim: int = 256
-    """units in each of the two hidden layers of every agent's actor and critics (the paper: two hidden layers; 256 from Haarnoja et al. 2018)"""
+    """units in each of the two hidden layers of every agent's actor and critics (the paper: two hidden layers; 256 from
+    Haarnoja et al. 2018)"""
     eval_frequency: int = 10_000
     """evaluate the mean action every this many steps (0: never)"""
     eval_episodes: int = 10
@@ -131,8 +119,18 @@ class Args:
 
 # Flags that may differ between a run and its resumption: they do not change the numbers.
 RESUME_MAY_CHANGE = {
-    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
-    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
+    "exp_name",
+    "cuda",
+    "torch_threads",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "runs_dir",
+    "save_model",
+    "save_interval",
+    "save_buffer",
+    "resume",
     "total_timesteps",
 }
 
@@ -157,7 +155,10 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
             env.action_space.seed(seed)
             return env
         except Exception as error:
-            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            warnings.warn(
+                f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: "
+                f"{error}); continuing without video"
+            )
             if env is not None:
                 env.close()
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
@@ -184,9 +185,12 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
     `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
     Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
     --policy-frequency and --target-network-frequency count these numbers."""
-    return [(step, (step // train_frequency - 1) * gradient_steps + g)
-            for step in range(first_step, last_step + 1) if step % train_frequency == 0
-            for g in range(1, gradient_steps + 1)]
+    return [
+        (step, (step // train_frequency - 1) * gradient_steps + g)
+        for step in range(first_step, last_step + 1)
+        if step % train_frequency == 0
+        for g in range(1, gradient_steps + 1)
+    ]
 
 
 def episode_seed(seed, stream, episode):
@@ -239,7 +243,9 @@ class AgentQNetworks(nn.Module):
         )
 
     def forward(self, x, a):
-        return torch.cat([qf(local_obs(x, self.layout, agent), a[:, agent.act]) for qf, agent in zip(self.qfs, self.layout.agents)], 1)
+        return torch.cat(
+            [qf(local_obs(x, self.layout, agent), a[:, agent.act]) for qf, agent in zip(self.qfs, self.layout.agents)], 1
+        )
 
 
 LOG_STD_MAX = 2
@@ -301,7 +307,8 @@ class Policy(nn.Module):
         super().__init__()
         self.layout = env.unwrapped.layout
         self.actors = nn.ModuleList(
-            Actor(local_obs_dim(self.layout, agent), agent_action_space(env, agent), hidden_dim) for agent in self.layout.agents
+            Actor(local_obs_dim(self.layout, agent), agent_action_space(env, agent), hidden_dim)
+            for agent in self.layout.agents
         )
 
     def get_action(self, x):
@@ -314,7 +321,10 @@ class Policy(nn.Module):
         return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
 
     def get_mean_action(self, x):
-        return torch.cat([actor.get_mean_action(local_obs(x, self.layout, agent)) for actor, agent in zip(self.actors, self.layout.agents)], 1)
+        return torch.cat(
+            [actor.get_mean_action(local_obs(x, self.layout, agent)) for actor, agent in zip(self.actors, self.layout.agents)],
+            1,
+        )
 
 
 class ReplayBufferSamples(NamedTuple):
@@ -363,9 +373,13 @@ class ReplayBuffer:
     def state_dict(self):
         n = self.size
         return {
-            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
-            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
-            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+            "pos": self.pos,
+            "full": self.full,
+            "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(),
+            "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(),
+            "terminations": self.terminations[:n].cpu(),
         }
 
     def load_state_dict(self, state):
@@ -449,7 +463,8 @@ def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
     if args.env not in envs.MULTI_AGENT_IDS:  # FULL_DEC needs the agents' layout (o_i, o_c, u_i) of a project task
         raise ValueError(
-            f"--env {args.env!r} has no multi-agent layout: FULL_DEC needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
+            f"--env {args.env!r} has no multi-agent layout: "
+            f"FULL_DEC needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
     if args.total_timesteps <= 0:
         raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
@@ -462,7 +477,17 @@ def check_args(args):
         raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size <= args.learning_starts:
         raise ValueError(f"--buffer-size must exceed --learning-starts={args.learning_starts}, got {args.buffer_size}")
-    for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads", "num_envs"):
+    for name in (
+        "train_frequency",
+        "gradient_steps",
+        "policy_frequency",
+        "target_network_frequency",
+        "hidden_dim",
+        "eval_episodes",
+        "save_interval",
+        "torch_threads",
+        "num_envs",
+    ):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -487,7 +512,9 @@ def save_checkpoint(path, checkpoint):
         if isinstance(part, dict):
             for key, value in part.items():
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
-                    raise FloatingPointError(f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)")
+                    raise FloatingPointError(
+                        f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)"
+                    )
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
@@ -513,7 +540,9 @@ def load_checkpoint(path, env_id=None, device="cpu"):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
-        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+        raise ValueError(
+            f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}"
+        )
     if checkpoint["algorithm"] != ALGORITHM:
         raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
     if checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -554,7 +583,9 @@ def main(args: Args) -> str:
     if args.resume is not None:
         checkpoint = load_checkpoint(args.resume, args.env)
         changed = {
-            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+            k: (v, getattr(args, k))
+            for k, v in checkpoint["args"].items()
+            if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
         }
         if changed:
             raise ValueError(
@@ -584,7 +615,10 @@ def main(args: Args) -> str:
     # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
     env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
     if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+        raise ValueError(
+            f"--env {args.env!r}: "
+            f"only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}"
+        )
     vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
 
     # FULL_DEC: per agent i an actor pi_i(u_i | o_i, o_c) and twin critics Q_i(o_i, o_c, u_i), with targets
@@ -605,20 +639,31 @@ def main(args: Args) -> str:
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per agent:
     # keep each agent's entropy near -|u_i|
     if args.autotune:
-        target_entropy = -torch.tensor([agent.act.stop - agent.act.start for agent in layout.agents], dtype=torch.float32, device=device)
+        target_entropy = -torch.tensor(
+            [agent.act.stop - agent.act.start for agent in layout.agents], dtype=torch.float32, device=device
+        )
         log_alpha = torch.zeros(n_agents, requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((n_agents,), args.alpha, device=device)
 
-    rb = ReplayBuffer(args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device)
+    rb = ReplayBuffer(
+        args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device
+    )
 
     global_step = 0  # environment steps taken, in all environments together
     episodes = [0] * args.num_envs  # index of each environment's current episode among its own
     if checkpoint is not None:
-        for name, module in [("policy", policy), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target), ("qf2_target", qf2_target),
-                             ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer)]:
+        for name, module in [
+            ("policy", policy),
+            ("qf1", qf1),
+            ("qf2", qf2),
+            ("qf1_target", qf1_target),
+            ("qf2_target", qf2_target),
+            ("actor_optimizer", actor_optimizer),
+            ("q_optimizer", q_optimizer),
+        ]:
             module.load_state_dict(checkpoint[name])
         if args.autotune:
             with torch.no_grad():
@@ -629,7 +674,9 @@ def main(args: Args) -> str:
         if checkpoint["buffer"] is not None:
             rb.load_state_dict(checkpoint["buffer"])
         else:
-            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+            warnings.warn(
+                f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume"
+            )
         if not checkpoint["episode_boundary"]:
             warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
         run_name = checkpoint["run_name"]
@@ -643,8 +690,12 @@ def main(args: Args) -> str:
         f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
     if args.track:
         wandb.init(
-            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-            config=vars(args), name=run_name, save_code=True,
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
         )
     # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
     writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
@@ -700,7 +751,9 @@ def main(args: Args) -> str:
         # ALGO LOGIC: training: --gradient-steps updates after every --train-frequency-th step, those of this
         # iteration's N steps in order. `rb.size`, not the step: after a resume without the buffer, refill first.
         # Every loss below is a vector of the agents' own losses, (n_agents,); their sum is minimized.
-        for step, update_step in scheduled_updates(global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps):
+        for step, update_step in scheduled_updates(
+            global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps
+        ):
             if not rb.full and rb.size - (global_step - step) <= args.learning_starts:  # the size after step's row
                 continue
             data = rb.sample(args.batch_size)
@@ -710,8 +763,9 @@ def main(args: Args) -> str:
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)  # (batch, n_agents)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
                 # soft Bellman backup (Haarnoja et al. 2018, eq. 3) of every agent, on the shared team reward
-                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
-                                                   next_state_log_pi, alpha, args.gamma)
+                next_q_value = soft_bellman_target(
+                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_state_log_pi, alpha, args.gamma
+                )
 
             qf1_a_values = qf1(data.observations, data.actions)  # (batch, n_agents), column i = Q_i(o_i, o_c, u_i)
             qf2_a_values = qf2(data.observations, data.actions)
@@ -731,7 +785,8 @@ def main(args: Args) -> str:
                     pi, log_pi, _ = policy.get_action(data.observations)
                     qf1_pi = qf1(data.observations, pi)  # column i depends on pi_i's u_i only
                     qf2_pi = qf2(data.observations, pi)
-                    # policy loss of agent i: E[alpha_i * log pi_i(u_i|o_i,o_c) - Q_i(o_i, o_c, u_i)] (Haarnoja et al. 2018, eq. 7)
+                    # policy loss of agent i: E[alpha_i * log pi_i(u_i|o_i,o_c) - Q_i(o_i, o_c, u_i)] (Haarnoja et al. 2018,
+                    # eq. 7)
                     actor_loss = policy_loss(log_pi, qf1_pi, qf2_pi, alpha)
 
                     actor_optimizer.zero_grad()
@@ -784,27 +839,30 @@ def main(args: Args) -> str:
         # checkpoint at the first step at or after each save interval at which every environment's
         # episode ends (exact resume), and at the end
         if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
-            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
-                "algorithm": ALGORITHM,
-                "format": CHECKPOINT_FORMAT,
-                "env_id": args.env,
-                "args": asdict(args),
-                "run_name": run_name,
-                "global_step": global_step,
-                "episodes": episodes,
-                "episode_boundary": bool(dones.all()),
-                "policy": policy.state_dict(),
-                "qf1": qf1.state_dict(),
-                "qf2": qf2.state_dict(),
-                "qf1_target": qf1_target.state_dict(),
-                "qf2_target": qf2_target.state_dict(),
-                "actor_optimizer": actor_optimizer.state_dict(),
-                "q_optimizer": q_optimizer.state_dict(),
-                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
-                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                "rng": get_rng_state(vec_env),
-                "buffer": rb.state_dict() if args.save_buffer else None,
-            })
+            save_checkpoint(
+                os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"),
+                {
+                    "algorithm": ALGORITHM,
+                    "format": CHECKPOINT_FORMAT,
+                    "env_id": args.env,
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "episodes": episodes,
+                    "episode_boundary": bool(dones.all()),
+                    "policy": policy.state_dict(),
+                    "qf1": qf1.state_dict(),
+                    "qf2": qf2.state_dict(),
+                    "qf1_target": qf1_target.state_dict(),
+                    "qf2_target": qf2_target.state_dict(),
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "q_optimizer": q_optimizer.state_dict(),
+                    "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                    "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                    "rng": get_rng_state(vec_env),
+                    "buffer": rb.state_dict() if args.save_buffer else None,
+                },
+            )
             next_save = (global_step // args.save_interval + 1) * args.save_interval
         progress.update(args.num_envs)
 

@@ -1,41 +1,17 @@
 """SHARED_Q: decentralized SAC actors trained against one central twin critic (MADDPG-style).
 
-The SHARED_Q baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent
-Action Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines": "similar
-architecture to FULL_DEC, but all agents are trained using a central critic", after MADDPG
-(Lowe et al. 2017, "Multi-Agent Actor-Critic for Mixed Cooperative-Competitive Environments",
-arXiv:1706.02275), with Soft Actor-Critic's entropy terms (Haarnoja et al. 2018,
-arXiv:1812.05905). Each agent i acts with its own policy pi_i(u_i | o_i, o_c) and needs nothing
-else at execution; training uses one central twin soft Q-function Q(o, u_1, ..., u_N) on the full
-observation and the joint action, with Polyak-averaged targets, and one temperature per agent
-(target entropy -|u_i|). In a cooperative task with one team reward, MADDPG's per-agent critics
-Q_i(x, u_1..u_N) all estimate the same function, so one central critic is shared by all agents.
-The layout of the task (`env.unwrapped.layout`, envs.Layout) says which slices are o_i, o_c and
-u_i, so any of envs.TASK_IDS works, the asymmetric one included.
+The SHARED_Q baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent Action Spaces"
+(Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, "Baselines", after MADDPG (Lowe et al. 2017,
+arXiv:1706.02275) with SAC's entropy terms. Agent i acts with its own pi_i(u_i | o_i, o_c); training uses one
+central twin critic Q(o, u_1, ..., u_N) and one temperature per agent (target entropy -|u_i|). The others'
+actions enter agent i's policy update from their current policies: one joint reparameterised sample, one loss
+E[sum_i alpha_i log pi_i - min Q(o, u)], whose gradient reaches pi_i through u_i only (FACMAC's form;
+docs/algorithms.md, "The baselines"). `env.unwrapped.layout` names the slices o_i, o_c and u_i.
 
     python sac_sharedq.py --env four-arm-lift --seed 1
 
-How the other agents' actions enter agent i's policy update: from their CURRENT policies. One
-joint reparameterised sample u = [u_1 ~ pi_1, ..., u_N ~ pi_N] is drawn, and every actor is
-updated by the one loss E[sum_i alpha_i log pi_i(u_i | o_i, o_c) - min(Q1, Q2)(o, u)]; its
-gradient for pi_i flows through u_i only, so agent i improves its action given what the others
-do now. This is SAC's policy loss for the product policy prod_i pi_i, the critic's soft Bellman
-target uses the same joint current-policy sample (policy evaluation and improvement agree), and
-it is clas_sac.py's actor loss without the latent action space, so SHARED_Q and CLAS differ in
-the action space only. MADDPG's own estimator (its eq. 5 and code) takes the others' actions
-from the replay buffer instead; those were taken by older policies (at first the uniform
-warm-up), and FACMAC (Peng et al. 2021, "Factored Multi-Agent Centralised Policy Gradients")
-found the current-policy, centralised gradient used here to work better.
-
-The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py sac_sharedq.py` shows
-the method. `--num-envs`, checkpoints and resume work as there (see its docstring): an
-iteration takes one step in each environment and makes as many updates; checkpoints are taken
-at the first step after every `--save-interval` steps at which every environment's episode
-ends, and at the end, holding every agent's actor, the central critics and their targets, the
-optimizers, the temperatures, the counters, the RNG states and, with `--save-buffer`, the
-replay buffer; `--resume` continues exactly; a run directory holding `INCOMPLETE` is not a
-finished result. `losses/alpha` is the mean of the agents' temperatures,
-`losses/alpha_agent{i}` each one.
+The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py sac_sharedq.py` shows the method.
+`losses/alpha` is the mean of the agents' temperatures, `losses/alpha_agent{i}` each one.
 """
 
 import os
@@ -72,7 +48,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled by default"""
     torch_threads: int = 1
-    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    """CPU threads for torch (1: small networks on a shared CPU rarely gain from more; docs/speed.md)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
     wandb_project_name: str = "clas"
@@ -80,17 +56,21 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
-    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; "
+    "needs moviepy and render_mode="rgb_array")"""
     runs_dir: str = "runs"
     """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
     save_model: bool = False
-    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    """whether to write checkpoints to `{run_dir}/checkpoints` (at episode boundaries, with every network, optimizer and RNG
+    state)"""
     save_interval: int = 100_000
     """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
     save_buffer: bool = False
-    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per
+    transition)"""
     resume: str | None = None
-    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+    """path of a checkpoint to continue from; "
+    "the other flags must match the checkpoint's run, except the run-management ones"""
 
     # Algorithm specific arguments
     env: str = "dual-arm-peg-in-hole"
@@ -114,7 +94,8 @@ class Args:
     q_lr: float = 3e-4
     """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
     train_frequency: int = 1
-    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with --gradient-steps 2)"""
+    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with
+    --gradient-steps 2)"""
     gradient_steps: int = 1
     """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
     policy_frequency: int = 2
@@ -126,7 +107,8 @@ class Args:
     autotune: bool = True
     """automatic tuning of the entropy coefficients, one per agent, target entropy -|u_i| (Haarnoja et al. 2018, Sec. 5)"""
     hidden_dim: int = 256
-    """units in each of the two hidden layers of every agent's actor and of the central critics (the paper: two hidden layers; 256 from Haarnoja et al. 2018)"""
+    """units in each of the two hidden layers of every agent's actor and of the central critics (the paper: two hidden layers;
+    256 from Haarnoja et al. 2018)"""
     eval_frequency: int = 10_000
     """evaluate the mean action every this many steps (0: never)"""
     eval_episodes: int = 10
@@ -137,8 +119,18 @@ class Args:
 
 # Flags that may differ between a run and its resumption: they do not change the numbers.
 RESUME_MAY_CHANGE = {
-    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
-    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
+    "exp_name",
+    "cuda",
+    "torch_threads",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "runs_dir",
+    "save_model",
+    "save_interval",
+    "save_buffer",
+    "resume",
     "total_timesteps",
 }
 
@@ -163,7 +155,10 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
             env.action_space.seed(seed)
             return env
         except Exception as error:
-            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            warnings.warn(
+                f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: "
+                f"{error}); continuing without video"
+            )
             if env is not None:
                 env.close()
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
@@ -190,9 +185,12 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
     `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
     Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
     --policy-frequency and --target-network-frequency count these numbers."""
-    return [(step, (step // train_frequency - 1) * gradient_steps + g)
-            for step in range(first_step, last_step + 1) if step % train_frequency == 0
-            for g in range(1, gradient_steps + 1)]
+    return [
+        (step, (step // train_frequency - 1) * gradient_steps + g)
+        for step in range(first_step, last_step + 1)
+        if step % train_frequency == 0
+        for g in range(1, gradient_steps + 1)
+    ]
 
 
 def episode_seed(seed, stream, episode):
@@ -293,7 +291,8 @@ class Policy(nn.Module):
         super().__init__()
         self.layout = env.unwrapped.layout
         self.actors = nn.ModuleList(
-            Actor(local_obs_dim(self.layout, agent), agent_action_space(env, agent), hidden_dim) for agent in self.layout.agents
+            Actor(local_obs_dim(self.layout, agent), agent_action_space(env, agent), hidden_dim)
+            for agent in self.layout.agents
         )
 
     def get_action(self, x):
@@ -306,7 +305,10 @@ class Policy(nn.Module):
         return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
 
     def get_mean_action(self, x):
-        return torch.cat([actor.get_mean_action(local_obs(x, self.layout, agent)) for actor, agent in zip(self.actors, self.layout.agents)], 1)
+        return torch.cat(
+            [actor.get_mean_action(local_obs(x, self.layout, agent)) for actor, agent in zip(self.actors, self.layout.agents)],
+            1,
+        )
 
 
 class ReplayBufferSamples(NamedTuple):
@@ -355,9 +357,13 @@ class ReplayBuffer:
     def state_dict(self):
         n = self.size
         return {
-            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
-            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
-            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+            "pos": self.pos,
+            "full": self.full,
+            "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(),
+            "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(),
+            "terminations": self.terminations[:n].cpu(),
         }
 
     def load_state_dict(self, state):
@@ -422,7 +428,9 @@ def policy_diagnostics(policy, rb, seed, n_obs=64, n_samples=16, n_rows=1024):
             mean, log_std = actor(local_obs(obs, policy.layout, agent))
             x = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=mean.device)
             y = torch.tanh(x)
-            log_prob = torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(1 - y.pow(2) + 1e-6)
+            log_prob = torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(
+                1 - y.pow(2) + 1e-6
+            )
             out[f"entropy_policy{i}"] = -log_prob.sum(1).mean().item()
             spread.append(y.view(-1, n_samples, y.shape[1]).std(1))
             executed.append((rb.actions[rows][:, agent.act] - actor.action_bias) / actor.action_scale)
@@ -473,7 +481,8 @@ def check_args(args):
     """Raise one ValueError for the first flag that cannot give a run, before anything is created."""
     if args.env not in envs.MULTI_AGENT_IDS:  # SHARED_Q needs the agents' layout (o_i, o_c, u_i) of a project task
         raise ValueError(
-            f"--env {args.env!r} has no multi-agent layout: SHARED_Q needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
+            f"--env {args.env!r} has no multi-agent layout: "
+            f"SHARED_Q needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
     if args.total_timesteps <= 0:
         raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
@@ -486,7 +495,17 @@ def check_args(args):
         raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size <= args.learning_starts:
         raise ValueError(f"--buffer-size must exceed --learning-starts={args.learning_starts}, got {args.buffer_size}")
-    for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads", "num_envs"):
+    for name in (
+        "train_frequency",
+        "gradient_steps",
+        "policy_frequency",
+        "target_network_frequency",
+        "hidden_dim",
+        "eval_episodes",
+        "save_interval",
+        "torch_threads",
+        "num_envs",
+    ):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -511,7 +530,9 @@ def save_checkpoint(path, checkpoint):
         if isinstance(part, dict):
             for key, value in part.items():
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
-                    raise FloatingPointError(f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)")
+                    raise FloatingPointError(
+                        f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)"
+                    )
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
@@ -537,7 +558,9 @@ def load_checkpoint(path, env_id=None, device="cpu"):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
-        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+        raise ValueError(
+            f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}"
+        )
     if checkpoint["algorithm"] != ALGORITHM:
         raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
     if checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -578,7 +601,9 @@ def main(args: Args) -> str:
     if args.resume is not None:
         checkpoint = load_checkpoint(args.resume, args.env)
         changed = {
-            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+            k: (v, getattr(args, k))
+            for k, v in checkpoint["args"].items()
+            if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
         }
         if changed:
             raise ValueError(
@@ -608,7 +633,10 @@ def main(args: Args) -> str:
     # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
     env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
     if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+        raise ValueError(
+            f"--env {args.env!r}: "
+            f"only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}"
+        )
     vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
 
     # SHARED_Q: per agent i an actor pi_i(u_i | o_i, o_c); one central twin critic Q(o, u), with targets
@@ -628,20 +656,31 @@ def main(args: Args) -> str:
     # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per agent:
     # keep each agent's entropy near -|u_i|
     if args.autotune:
-        target_entropy = -torch.tensor([agent.act.stop - agent.act.start for agent in layout.agents], dtype=torch.float32, device=device)
+        target_entropy = -torch.tensor(
+            [agent.act.stop - agent.act.start for agent in layout.agents], dtype=torch.float32, device=device
+        )
         log_alpha = torch.zeros(n_agents, requires_grad=True, device=device)
         alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
         alpha = torch.full((n_agents,), args.alpha, device=device)
 
-    rb = ReplayBuffer(args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device)
+    rb = ReplayBuffer(
+        args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device
+    )
 
     global_step = 0  # environment steps taken, in all environments together
     episodes = [0] * args.num_envs  # index of each environment's current episode among its own
     if checkpoint is not None:
-        for name, module in [("policy", policy), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target), ("qf2_target", qf2_target),
-                             ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer)]:
+        for name, module in [
+            ("policy", policy),
+            ("qf1", qf1),
+            ("qf2", qf2),
+            ("qf1_target", qf1_target),
+            ("qf2_target", qf2_target),
+            ("actor_optimizer", actor_optimizer),
+            ("q_optimizer", q_optimizer),
+        ]:
             module.load_state_dict(checkpoint[name])
         if args.autotune:
             with torch.no_grad():
@@ -652,7 +691,9 @@ def main(args: Args) -> str:
         if checkpoint["buffer"] is not None:
             rb.load_state_dict(checkpoint["buffer"])
         else:
-            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+            warnings.warn(
+                f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume"
+            )
         if not checkpoint["episode_boundary"]:
             warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
         run_name = checkpoint["run_name"]
@@ -666,8 +707,12 @@ def main(args: Args) -> str:
         f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
     if args.track:
         wandb.init(
-            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-            config=vars(args), name=run_name, save_code=True,
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
         )
     # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
     writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
@@ -722,7 +767,9 @@ def main(args: Args) -> str:
 
         # ALGO LOGIC: training: --gradient-steps updates after every --train-frequency-th step, those of this
         # iteration's N steps in order. `rb.size`, not the step: after a resume without the buffer, refill first.
-        for step, update_step in scheduled_updates(global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps):
+        for step, update_step in scheduled_updates(
+            global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps
+        ):
             if not rb.full and rb.size - (global_step - step) <= args.learning_starts:  # the size after step's row
                 continue
             data = rb.sample(args.batch_size)
@@ -732,8 +779,9 @@ def main(args: Args) -> str:
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
                 # soft Bellman backup (Haarnoja et al. 2018, eq. 3): every agent's entropy, each with its temperature
-                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
-                                                   next_state_log_pi, alpha, args.gamma)
+                next_q_value = soft_bellman_target(
+                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_state_log_pi, alpha, args.gamma
+                )
 
             qf1_a_values = qf1(data.observations, data.actions).view(-1)
             qf2_a_values = qf2(data.observations, data.actions).view(-1)
@@ -751,7 +799,7 @@ def main(args: Args) -> str:
                 qf2.requires_grad_(False)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
                     # one joint sample of the CURRENT policies: agent i's gradient flows through u_i, the others'
-                    # actions u_j are what pi_j does now (not the buffer's, as in MADDPG's eq. 5; see the docstring)
+                    # actions u_j are what pi_j does now (not the buffer's, as in MADDPG's eq. 5: FACMAC's form)
                     pi, log_pi, _ = policy.get_action(data.observations)
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
@@ -810,27 +858,30 @@ def main(args: Args) -> str:
         # checkpoint at the first step at or after each save interval at which every environment's
         # episode ends (exact resume), and at the end
         if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
-            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
-                "algorithm": ALGORITHM,
-                "format": CHECKPOINT_FORMAT,
-                "env_id": args.env,
-                "args": asdict(args),
-                "run_name": run_name,
-                "global_step": global_step,
-                "episodes": episodes,
-                "episode_boundary": bool(dones.all()),
-                "policy": policy.state_dict(),
-                "qf1": qf1.state_dict(),
-                "qf2": qf2.state_dict(),
-                "qf1_target": qf1_target.state_dict(),
-                "qf2_target": qf2_target.state_dict(),
-                "actor_optimizer": actor_optimizer.state_dict(),
-                "q_optimizer": q_optimizer.state_dict(),
-                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
-                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                "rng": get_rng_state(vec_env),
-                "buffer": rb.state_dict() if args.save_buffer else None,
-            })
+            save_checkpoint(
+                os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"),
+                {
+                    "algorithm": ALGORITHM,
+                    "format": CHECKPOINT_FORMAT,
+                    "env_id": args.env,
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "episodes": episodes,
+                    "episode_boundary": bool(dones.all()),
+                    "policy": policy.state_dict(),
+                    "qf1": qf1.state_dict(),
+                    "qf2": qf2.state_dict(),
+                    "qf1_target": qf1_target.state_dict(),
+                    "qf2_target": qf2_target.state_dict(),
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "q_optimizer": q_optimizer.state_dict(),
+                    "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                    "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                    "rng": get_rng_state(vec_env),
+                    "buffer": rb.state_dict() if args.save_buffer else None,
+                },
+            )
             next_save = (global_step // args.save_interval + 1) * args.save_interval
         progress.update(args.num_envs)
 

@@ -1,51 +1,19 @@
 """SINGLE: one SAC agent that sees the full observation and outputs all robots' actions.
 
 The SINGLE baseline of "CLAS: Coordinating Multi-Robot Manipulation with Central Latent
-Action Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), trained with Soft Actor-Critic
-(Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications", arXiv:1812.05905):
-twin soft Q-functions, Polyak-averaged targets, a tanh-squashed Gaussian policy and a learned
-temperature. The file follows CleanRL's `sac_continuous_action.py`
-(https://docs.cleanrl.dev/rl-algorithms/sac/), and the other algorithm scripts copy it.
+Action Spaces" (Aljalbout, Karl, van der Smagt, L4DC 2023), Experiments, trained with Soft Actor-Critic
+(Haarnoja et al. 2018, arXiv:1812.05905): twin soft Q-functions, Polyak-averaged targets, a tanh-squashed
+Gaussian policy and a learned temperature. The file follows CleanRL's `sac_continuous_action.py`, and the
+other algorithm scripts copy its SAC skeleton line for line.
 
     python sac_single.py --env four-arm-lift --seed 1
     python sac_single.py --env Pendulum-v1 --total-timesteps 20000   # any gymnasium id works
 
-Differences from CleanRL's SAC, all on purpose:
-- `--num-envs N` environments in a gymnasium vector env without autoreset (in this process for
-  N = 1, one subprocess each for N > 1), each reset by this script at its episode ends with a
-  seed derived from (--seed, episode index). `next_obs` from `step` is then the true next
-  observation even when the time limit truncates the episode, there is no autoreset step to
-  skip, and the environments' randomness is reproducible after a resume without pickling the
-  simulator. Steps are counted per environment: an iteration takes N steps, and
-  `--total-timesteps` (a multiple of N) is the number of transitions collected.
-- The update schedule is stable-baselines3's: `--gradient-steps G` updates after every
-  `--train-frequency F` environment steps (default 1 and 1, CleanRL's; robosuite's SAC benchmark
-  makes 1,000 per 2,500 steps: F = 5, G = 2). Updates are numbered as if the schedule ran from
-  step 0 (`scheduled_updates`), and `--policy-frequency` and `--target-network-frequency` count
-  them, as in SB3 and rlkit. An iteration's N steps come first, then the updates of those of its
-  steps that are multiples of F, in order; so F, G and the update-to-data ratio G / F mean the
-  same at any N. Losses are logged every 100 updates, at the environment step they follow.
-- A time limit is a truncation, not a termination: the critic target bootstraps through it.
-- Evaluation on a separate environment with the mean action (`eval/...` in TensorBoard).
-- Checkpoints and exact resume (`--save-model`, `--save-buffer`, `--resume`).
-
-Checkpoints (`--save-model`) are written to `{runs_dir}/{run_name}/checkpoints/step_{N}.pt`
-at the first step at or after every `--save-interval` steps at which every environment ends an
-episode (for tasks without terminal states, like the project's, the first episode end), and at
-the last step. Each holds: the actor, both critics and both target critics, the three Adam
-optimizers, log-alpha, the step counter and one episode counter per environment, the Args, and
-the RNG states (python, numpy, torch, the vector env's action space; not the environments'
-own, which every seeded reset reseeds). With `--save-buffer` it also holds the replay buffer.
-Not stored: the simulator's state (MuJoCo has no portable snapshot of a robosuite task), which
-is why checkpoints are taken at episode boundaries: the next episodes start from
-`reset(seed=...)`, so a resumed run takes exactly the same steps as an uninterrupted one.
-`--resume PATH` continues the run in its own run directory (TensorBoard events logged after
-the checkpoint by the interrupted process are purged) and gives identical numbers if the
-checkpoint holds the buffer and was taken at an episode boundary. Without the buffer,
-training continues from an empty buffer (refilled with `--learning-starts` policy steps
-before updates resume); from the end-of-run checkpoint, which may be mid-episode, the
-episodes under way are restarted. Both cases warn. A run directory that holds a file `INCOMPLETE`
-is not a finished result: the run is still going, crashed or was interrupted.
+Differences from CleanRL's SAC, all on purpose (docs/algorithms.md, "SAC"): environments without autoreset,
+reset by this script with seeds from (--seed, episode index); stable-baselines3's update schedule
+(--train-frequency, --gradient-steps); time limits bootstrapped, never stored as terminations; evaluation with
+the mean action; checkpoints at episode boundaries (--save-model, --save-buffer) from which --resume continues
+with identical numbers. A run directory holding a file `INCOMPLETE` is not a finished result.
 """
 
 import os
@@ -82,7 +50,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be enabled by default"""
     torch_threads: int = 1
-    """CPU threads for torch (256x256 update, 2-core CPU: two threads 1.3x faster when the other core idles, 6-15x slower when it is busy)"""
+    """CPU threads for torch (1: small networks on a shared CPU rarely gain from more; docs/speed.md)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install wandb`)"""
     wandb_project_name: str = "clas"
@@ -90,17 +58,21 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     capture_video: bool = False
-    """whether to record the first episode of every evaluation (`{run_dir}/videos`; needs moviepy and render_mode="rgb_array")"""
+    """whether to record the first episode of every evaluation (`{run_dir}/videos`; "
+    "needs moviepy and render_mode="rgb_array")"""
     runs_dir: str = "runs"
     """the folder holding the run directories `{env}__{exp_name}__{seed}__{time}`"""
     save_model: bool = False
-    """whether to write checkpoints to `{run_dir}/checkpoints` (see the module docstring for their contents)"""
+    """whether to write checkpoints to `{run_dir}/checkpoints` (at episode boundaries, with every network, optimizer and RNG
+    state)"""
     save_interval: int = 100_000
     """a checkpoint at the first episode end at or after every this many steps, and one at the end"""
     save_buffer: bool = False
-    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per transition)"""
+    """whether checkpoints also hold the replay buffer (needed for an exact resume; 4 bytes x (2 obs + action + 2) per
+    transition)"""
     resume: str | None = None
-    """path of a checkpoint to continue from; the other flags must match the checkpoint's run, except the run-management ones"""
+    """path of a checkpoint to continue from; "
+    "the other flags must match the checkpoint's run, except the run-management ones"""
 
     # Algorithm specific arguments
     env: str = "dual-arm-peg-in-hole"
@@ -124,7 +96,8 @@ class Args:
     q_lr: float = 3e-4
     """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
     train_frequency: int = 1
-    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with --gradient-steps 2)"""
+    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with
+    --gradient-steps 2)"""
     gradient_steps: int = 1
     """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
     policy_frequency: int = 2
@@ -136,7 +109,8 @@ class Args:
     autotune: bool = True
     """automatic tuning of the entropy coefficient, target entropy -|A| (Haarnoja et al. 2018, Sec. 5)"""
     hidden_dim: int = 256
-    """units in each of the two hidden layers of actor and critics (the paper: two hidden layers; 256 from Haarnoja et al. 2018)"""
+    """units in each of the two hidden layers of actor and critics (the paper: two hidden layers; 256 from Haarnoja et al.
+    2018)"""
     eval_frequency: int = 10_000
     """evaluate the mean action every this many steps (0: never)"""
     eval_episodes: int = 10
@@ -147,8 +121,18 @@ class Args:
 
 # Flags that may differ between a run and its resumption: they do not change the numbers.
 RESUME_MAY_CHANGE = {
-    "exp_name", "cuda", "torch_threads", "track", "wandb_project_name", "wandb_entity",
-    "capture_video", "runs_dir", "save_model", "save_interval", "save_buffer", "resume",
+    "exp_name",
+    "cuda",
+    "torch_threads",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "runs_dir",
+    "save_model",
+    "save_interval",
+    "save_buffer",
+    "resume",
     "total_timesteps",
 }
 
@@ -173,7 +157,10 @@ def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_s
             env.action_space.seed(seed)
             return env
         except Exception as error:
-            warnings.warn(f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: {error}); continuing without video")
+            warnings.warn(
+                f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: "
+                f"{error}); continuing without video"
+            )
             if env is not None:
                 env.close()
     env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
@@ -200,9 +187,12 @@ def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
     `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
     Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
     --policy-frequency and --target-network-frequency count these numbers."""
-    return [(step, (step // train_frequency - 1) * gradient_steps + g)
-            for step in range(first_step, last_step + 1) if step % train_frequency == 0
-            for g in range(1, gradient_steps + 1)]
+    return [
+        (step, (step // train_frequency - 1) * gradient_steps + g)
+        for step in range(first_step, last_step + 1)
+        if step % train_frequency == 0
+        for g in range(1, gradient_steps + 1)
+    ]
 
 
 def episode_seed(seed, stream, episode):
@@ -319,9 +309,13 @@ class ReplayBuffer:
     def state_dict(self):
         n = self.size
         return {
-            "pos": self.pos, "full": self.full, "observations": self.observations[:n].cpu(),
-            "next_observations": self.next_observations[:n].cpu(), "actions": self.actions[:n].cpu(),
-            "rewards": self.rewards[:n].cpu(), "terminations": self.terminations[:n].cpu(),
+            "pos": self.pos,
+            "full": self.full,
+            "observations": self.observations[:n].cpu(),
+            "next_observations": self.next_observations[:n].cpu(),
+            "actions": self.actions[:n].cpu(),
+            "rewards": self.rewards[:n].cpu(),
+            "terminations": self.terminations[:n].cpu(),
         }
 
     def load_state_dict(self, state):
@@ -382,12 +376,16 @@ def policy_diagnostics(actor, rb, seed, n_obs=64, n_samples=16, n_rows=1024):
         mean, log_std = actor(obs)
         x = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=mean.device)
         y = torch.tanh(x)
-        log_prob = torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(1 - y.pow(2) + 1e-6)
+        log_prob = torch.distributions.Normal(mean, log_std.exp(), validate_args=False).log_prob(x) - torch.log(
+            1 - y.pow(2) + 1e-6
+        )
         rows = buffer_rows(rb, n_rows, newest=True)
         executed = (rb.actions[rows] - actor.action_bias) / actor.action_scale
-        return {"entropy_policy0": -log_prob.sum(1).mean().item(),
-                "action_spread": y.view(-1, n_samples, y.shape[1]).std(1).mean().item(),
-                "saturated_fraction": (executed.abs() > 0.95).float().mean().item()}
+        return {
+            "entropy_policy0": -log_prob.sum(1).mean().item(),
+            "action_spread": y.view(-1, n_samples, y.shape[1]).std(1).mean().item(),
+            "saturated_fraction": (executed.abs() > 0.95).float().mean().item(),
+        }
 
 
 def evaluate(actor, env, num_episodes, seed, device, video_name=None):
@@ -446,7 +444,17 @@ def check_args(args):
         raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size <= args.learning_starts:
         raise ValueError(f"--buffer-size must exceed --learning-starts={args.learning_starts}, got {args.buffer_size}")
-    for name in ("train_frequency", "gradient_steps", "policy_frequency", "target_network_frequency", "hidden_dim", "eval_episodes", "save_interval", "torch_threads", "num_envs"):
+    for name in (
+        "train_frequency",
+        "gradient_steps",
+        "policy_frequency",
+        "target_network_frequency",
+        "hidden_dim",
+        "eval_episodes",
+        "save_interval",
+        "torch_threads",
+        "num_envs",
+    ):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.total_timesteps % args.num_envs:
@@ -471,7 +479,9 @@ def save_checkpoint(path, checkpoint):
         if isinstance(part, dict):
             for key, value in part.items():
                 if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
-                    raise FloatingPointError(f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)")
+                    raise FloatingPointError(
+                        f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)"
+                    )
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
@@ -497,7 +507,9 @@ def load_checkpoint(path, env_id=None, device="cpu"):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
-        raise ValueError(f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}")
+        raise ValueError(
+            f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}"
+        )
     if checkpoint["algorithm"] != ALGORITHM:
         raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
     if checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -538,7 +550,9 @@ def main(args: Args) -> str:
     if args.resume is not None:
         checkpoint = load_checkpoint(args.resume, args.env)
         changed = {
-            k: (v, getattr(args, k)) for k, v in checkpoint["args"].items() if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
+            k: (v, getattr(args, k))
+            for k, v in checkpoint["args"].items()
+            if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
         }
         if changed:
             raise ValueError(
@@ -568,7 +582,10 @@ def main(args: Args) -> str:
     # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
     env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
     if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(f"--env {args.env!r}: only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}")
+        raise ValueError(
+            f"--env {args.env!r}: "
+            f"only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}"
+        )
     vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
 
     actor = Actor(env, args.hidden_dim).to(device)
@@ -591,13 +608,22 @@ def main(args: Args) -> str:
     else:
         alpha = args.alpha
 
-    rb = ReplayBuffer(args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device)
+    rb = ReplayBuffer(
+        args.buffer_size, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), device
+    )
 
     global_step = 0  # environment steps taken, in all environments together
     episodes = [0] * args.num_envs  # index of each environment's current episode among its own
     if checkpoint is not None:
-        for name, module in [("actor", actor), ("qf1", qf1), ("qf2", qf2), ("qf1_target", qf1_target), ("qf2_target", qf2_target),
-                             ("actor_optimizer", actor_optimizer), ("q_optimizer", q_optimizer)]:
+        for name, module in [
+            ("actor", actor),
+            ("qf1", qf1),
+            ("qf2", qf2),
+            ("qf1_target", qf1_target),
+            ("qf2_target", qf2_target),
+            ("actor_optimizer", actor_optimizer),
+            ("q_optimizer", q_optimizer),
+        ]:
             module.load_state_dict(checkpoint[name])
         if args.autotune:
             with torch.no_grad():
@@ -608,7 +634,9 @@ def main(args: Args) -> str:
         if checkpoint["buffer"] is not None:
             rb.load_state_dict(checkpoint["buffer"])
         else:
-            warnings.warn(f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume")
+            warnings.warn(
+                f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume"
+            )
         if not checkpoint["episode_boundary"]:
             warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
         run_name = checkpoint["run_name"]
@@ -622,8 +650,12 @@ def main(args: Args) -> str:
         f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
     if args.track:
         wandb.init(
-            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-            config=vars(args), name=run_name, save_code=True,
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
         )
     # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
     writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
@@ -678,7 +710,9 @@ def main(args: Args) -> str:
 
         # ALGO LOGIC: training: --gradient-steps updates after every --train-frequency-th step, those of this
         # iteration's N steps in order. `rb.size`, not the step: after a resume without the buffer, refill first.
-        for step, update_step in scheduled_updates(global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps):
+        for step, update_step in scheduled_updates(
+            global_step - args.num_envs + 1, global_step, args.train_frequency, args.gradient_steps
+        ):
             if not rb.full and rb.size - (global_step - step) <= args.learning_starts:  # the size after step's row
                 continue
             data = rb.sample(args.batch_size)
@@ -687,8 +721,9 @@ def main(args: Args) -> str:
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
                 # soft Bellman backup (Haarnoja et al. 2018, eq. 3), with the smaller of the twin targets
-                next_q_value = soft_bellman_target(data.rewards, data.terminations, qf1_next_target, qf2_next_target,
-                                                   next_state_log_pi, alpha, args.gamma)
+                next_q_value = soft_bellman_target(
+                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_state_log_pi, alpha, args.gamma
+                )
 
             qf1_a_values = qf1(data.observations, data.actions).view(-1)
             qf2_a_values = qf2(data.observations, data.actions).view(-1)
@@ -761,27 +796,30 @@ def main(args: Args) -> str:
         # checkpoint at the first step at or after each save interval at which every environment's
         # episode ends (exact resume), and at the end
         if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
-            save_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"), {
-                "algorithm": ALGORITHM,
-                "format": CHECKPOINT_FORMAT,
-                "env_id": args.env,
-                "args": asdict(args),
-                "run_name": run_name,
-                "global_step": global_step,
-                "episodes": episodes,
-                "episode_boundary": bool(dones.all()),
-                "actor": actor.state_dict(),
-                "qf1": qf1.state_dict(),
-                "qf2": qf2.state_dict(),
-                "qf1_target": qf1_target.state_dict(),
-                "qf2_target": qf2_target.state_dict(),
-                "actor_optimizer": actor_optimizer.state_dict(),
-                "q_optimizer": q_optimizer.state_dict(),
-                "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
-                "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                "rng": get_rng_state(vec_env),
-                "buffer": rb.state_dict() if args.save_buffer else None,
-            })
+            save_checkpoint(
+                os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"),
+                {
+                    "algorithm": ALGORITHM,
+                    "format": CHECKPOINT_FORMAT,
+                    "env_id": args.env,
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "episodes": episodes,
+                    "episode_boundary": bool(dones.all()),
+                    "actor": actor.state_dict(),
+                    "qf1": qf1.state_dict(),
+                    "qf2": qf2.state_dict(),
+                    "qf1_target": qf1_target.state_dict(),
+                    "qf2_target": qf2_target.state_dict(),
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "q_optimizer": q_optimizer.state_dict(),
+                    "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
+                    "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
+                    "rng": get_rng_state(vec_env),
+                    "buffer": rb.state_dict() if args.save_buffer else None,
+                },
+            )
             next_save = (global_step // args.save_interval + 1) * args.save_interval
         progress.update(args.num_envs)
 

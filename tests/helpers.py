@@ -5,14 +5,18 @@ import types
 import gymnasium as gym
 import numpy as np
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import envs
+from plot import read_scalars
 
 # a made-up three-agent layout with unequal parts: o_1 = obs[0:5], o_2 = obs[5:9], o_3 = obs[9:15],
 # o_c = obs[15:18]; u_1 = act[0:3], u_2 = act[3:5], u_3 = act[5:9]
 THREE_AGENTS = envs.Layout(
-    (envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 9), slice(3, 5)), envs.Agent("C", slice(9, 15), slice(5, 9))),
+    (
+        envs.Agent("A", slice(0, 5), slice(0, 3)),
+        envs.Agent("B", slice(5, 9), slice(3, 5)),
+        envs.Agent("C", slice(9, 15), slice(5, 9)),
+    ),
     slice(15, 18),
 )
 
@@ -21,7 +25,8 @@ def stub_env(layout=THREE_AGENTS):
     """What the multi-agent modules read from a task: its layout and its spaces (no simulator)."""
     obs_dim, act_dim = layout.shared_obs.stop, layout.agents[-1].act.stop
     env = types.SimpleNamespace(
-        layout=layout, observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        layout=layout,
+        observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
         action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
     )
     env.unwrapped = env
@@ -32,8 +37,16 @@ def tiny_args(module, tmp_path, **overrides):
     """Args of a script for a run of four 30-step dual-arm-lift episodes with small networks; updates (SAC, or SAC
     after the latent model's warm-up) after 60 steps."""
     fields = dict(
-        env="dual-arm-lift", seed=1, total_timesteps=120, batch_size=16, hidden_dim=32, buffer_size=10_000,
-        max_episode_steps=30, eval_frequency=0, eval_episodes=1, runs_dir=str(tmp_path / "runs"),
+        env="dual-arm-lift",
+        seed=1,
+        total_timesteps=120,
+        batch_size=16,
+        hidden_dim=32,
+        buffer_size=10_000,
+        max_episode_steps=30,
+        eval_frequency=0,
+        eval_episodes=1,
+        runs_dir=str(tmp_path / "runs"),
     )
     if "warmup_steps" in module.Args.__dataclass_fields__:
         fields.update(warmup_steps=60, model_hidden_dim=32)
@@ -47,8 +60,16 @@ def toy_args(module, tmp_path, start=100, **overrides):
     """Args of a script for a tiny run of the toy task (cooperative-bar): 300 steps, 16-unit networks, updates (or the
     latent model's warm-up's end) after `start` steps."""
     fields = module.Args.__dataclass_fields__
-    args = dict(env="cooperative-bar", seed=1, total_timesteps=300, batch_size=32, hidden_dim=16, buffer_size=1000,
-                eval_frequency=0, runs_dir=str(tmp_path))
+    args = dict(
+        env="cooperative-bar",
+        seed=1,
+        total_timesteps=300,
+        batch_size=32,
+        hidden_dim=16,
+        buffer_size=1000,
+        eval_frequency=0,
+        runs_dir=str(tmp_path),
+    )
     args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = start
     if "model_hidden_dim" in fields:
         args["model_hidden_dim"] = 16
@@ -66,12 +87,11 @@ def write(path, payload):
 
 
 def scalars(run_dir, without=("charts/SPS",)):
-    """{tag: [(step, value), ...]} as TensorBoard reads the run directory (purges included)."""
-    accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    accumulator.Reload()
+    """{tag: [(step, value), ...]} as TensorBoard reads the run directory (purges included; plot.read_scalars)."""
     return {
-        tag: [(event.step, event.value) for event in accumulator.Scalars(tag)]
-        for tag in accumulator.Tags()["scalars"] if tag not in without
+        tag: [(event.step, event.value) for event in events]
+        for tag, events in read_scalars(run_dir).items()
+        if tag not in without
     }
 
 

@@ -1,8 +1,9 @@
-"""Tests of benchmark.py: the exact commands, real tiny sac_single runs, failures, Ctrl-C, --resume, Slurm (about 80 s).
+"""Tests of benchmark.py: the exact commands, real tiny sac_single runs, failures, Ctrl-C, --resume, Slurm.
 
-    pytest tests/test_benchmark.py
+pytest tests/test_benchmark.py
 """
 
+import ctypes
 import os
 import shlex
 import signal
@@ -21,7 +22,7 @@ from helpers import scalars
 TINY = "--total-timesteps 300 --learning-starts 100 --eval-frequency 0 --batch-size 32 --hidden-dim 32 --buffer-size 1000"
 
 # A stand-in algorithm script: records how it was called, then sleeps or exits with a given code.
-FAKE_SCRIPT = '''ALGORITHM = "{name}"
+FAKE_SCRIPT = """ALGORITHM = "{name}"
 import os, sys, time
 args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
 os.makedirs(args["--runs-dir"], exist_ok=True)
@@ -30,7 +31,7 @@ with open(os.path.join(args["--runs-dir"], args["--seed"] + ".pid"), "w") as f:
 print("fake run", " ".join(sys.argv[1:]))
 time.sleep({sleep})
 sys.exit({code})
-'''
+"""
 
 
 def read(path):
@@ -49,15 +50,33 @@ def test_dry_run_prints_exactly_the_commands_in_algo_env_seed_order(tmp_path, ca
     scripts = fake_scripts(tmp_path)
     runs = str(tmp_path / "runs")
     args = benchmark.Args(
-        algos=("algo_b", "algo_a"), envs=("four-arm-lift", "dual-arm-lift"), seeds=(2, 1),
-        extra="--total-timesteps 1000 --learning-starts 100", algo_extra=("algo_a=--note 'two words'",),
-        runs_dir=runs, scripts_dir=scripts, dry_run=True,
+        algos=("algo_b", "algo_a"),
+        envs=("four-arm-lift", "dual-arm-lift"),
+        seeds=(2, 1),
+        extra="--total-timesteps 1000 --learning-starts 100",
+        algo_extra=("algo_a=--note 'two words'",),
+        runs_dir=runs,
+        scripts_dir=scripts,
+        dry_run=True,
     )
 
     def command(algo, env, seed):
         extra = ["--note", "two words"] if algo == "algo_a" else []
-        return [sys.executable, os.path.join(scripts, f"{algo}.py"), "--env", env, "--seed", seed, "--runs-dir", runs,
-                "--total-timesteps", "1000", "--learning-starts", "100", *extra]
+        return [
+            sys.executable,
+            os.path.join(scripts, f"{algo}.py"),
+            "--env",
+            env,
+            "--seed",
+            seed,
+            "--runs-dir",
+            runs,
+            "--total-timesteps",
+            "1000",
+            "--learning-starts",
+            "100",
+            *extra,
+        ]
 
     expected = [command(a, e, s) for a in ("algo_b", "algo_a") for e in ("four-arm-lift", "dual-arm-lift") for s in ("2", "1")]
     assert benchmark.build_commands(args) == expected
@@ -71,18 +90,44 @@ def test_dry_run_uses_the_repository_scripts_and_slurm_dry_run_needs_no_submitit
     args = benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), seeds=(7,), runs_dir="runs", dry_run=True)
     assert benchmark.main(args) == 0
     local = capsys.readouterr().out
-    assert local == shlex.join([sys.executable, os.path.join(benchmark.REPO_DIR, "sac_single.py"),
-                                "--env", "Pendulum-v1", "--seed", "7", "--runs-dir", "runs"]) + "\n"
+    assert (
+        local
+        == shlex.join(
+            [
+                sys.executable,
+                os.path.join(benchmark.REPO_DIR, "sac_single.py"),
+                "--env",
+                "Pendulum-v1",
+                "--seed",
+                "7",
+                "--runs-dir",
+                "runs",
+            ]
+        )
+        + "\n"
+    )
     args.backend = "slurm"
     assert benchmark.main(args) == 0
     assert capsys.readouterr().out == local
 
 
 def test_cli_takes_extra_flags_written_with_equals():
-    args = tyro.cli(benchmark.Args, args=[
-        "--algos", "sac_single", "--envs", "Pendulum-v1", "dual-arm-lift", "--seeds", "1", "2",
-        "--extra=--total-timesteps 300 --learning-starts 100", "--algo-extra", "sac_single=--gamma 0.9",
-    ])
+    args = tyro.cli(
+        benchmark.Args,
+        args=[
+            "--algos",
+            "sac_single",
+            "--envs",
+            "Pendulum-v1",
+            "dual-arm-lift",
+            "--seeds",
+            "1",
+            "2",
+            "--extra=--total-timesteps 300 --learning-starts 100",
+            "--algo-extra",
+            "sac_single=--gamma 0.9",
+        ],
+    )
     assert (args.algos, args.envs, args.seeds) == (("sac_single",), ("Pendulum-v1", "dual-arm-lift"), (1, 2))
     assert benchmark.build_commands(args)[0][-6:] == ["--total-timesteps", "300", "--learning-starts", "100", "--gamma", "0.9"]
 
@@ -97,17 +142,20 @@ def test_unknown_algorithm_is_a_clear_error_listing_the_available_ones():
         benchmark.build_commands(benchmark.Args(algos=("envs",), envs=("Pendulum-v1",)))
 
 
-@pytest.mark.parametrize("fields, message", [
-    ({"extra": "--seed 3"}, "--extra sets --seed"),
-    ({"extra": "--runs-dir=elsewhere"}, "--extra sets --runs-dir"),
-    ({"extra": "--x 'unclosed"}, "cannot split --extra"),
-    ({"envs": ("bad__env",)}, "bad --envs value 'bad__env'"),
-    ({"seeds": (1, 1)}, "--seeds repeats a value"),
-    ({"seeds": ()}, "--seeds needs at least one value"),
-    ({"algo_extra": ("--gamma 0.9",)}, "is not ALGO=FLAGS"),
-    ({"algo_extra": ("clas_sac=--gamma 0.9",)}, "is not ALGO=FLAGS"),
-    ({"workers": 0}, "--workers must be at least 1"),
-])
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        ({"extra": "--seed 3"}, "--extra sets --seed"),
+        ({"extra": "--runs-dir=elsewhere"}, "--extra sets --runs-dir"),
+        ({"extra": "--x 'unclosed"}, "cannot split --extra"),
+        ({"envs": ("bad__env",)}, "bad --envs value 'bad__env'"),
+        ({"seeds": (1, 1)}, "--seeds repeats a value"),
+        ({"seeds": ()}, "--seeds needs at least one value"),
+        ({"algo_extra": ("--gamma 0.9",)}, "is not ALGO=FLAGS"),
+        ({"algo_extra": ("clas_sac=--gamma 0.9",)}, "is not ALGO=FLAGS"),
+        ({"workers": 0}, "--workers must be at least 1"),
+    ],
+)
 def test_bad_grid_arguments_are_clear_errors(fields, message):
     args = benchmark.Args(**{"algos": ("sac_single",), "envs": ("Pendulum-v1",), **fields})
     with pytest.raises(SystemExit, match=message.replace("'", ".")):
@@ -131,7 +179,10 @@ def test_local_grid_of_two_tiny_pendulum_runs_is_ok_and_leaves_finished_run_dirs
         log = os.path.join(runs, "logs", f"Pendulum-v1__sac_single__{seed}.log")
         assert log in out and "--seed" in read(log)
     run_dirs = sorted(name for name in os.listdir(runs) if name != "logs")
-    assert [plot.parse_run_name(name) for name in run_dirs] == [("Pendulum-v1", "sac_single", 1), ("Pendulum-v1", "sac_single", 2)]
+    assert [plot.parse_run_name(name) for name in run_dirs] == [
+        ("Pendulum-v1", "sac_single", 1),
+        ("Pendulum-v1", "sac_single", 2),
+    ]
     for name in run_dirs:
         assert not os.path.exists(os.path.join(runs, name, "INCOMPLETE"))
     # and plot.py reads them: one 200-step episode each within 300 steps
@@ -139,10 +190,13 @@ def test_local_grid_of_two_tiny_pendulum_runs_is_ok_and_leaves_finished_run_dirs
     assert skipped == [] and [list(run.steps) for run in loaded] == [[200], [200]]
 
 
-@pytest.mark.parametrize("extra, env, returncode, in_log", [
-    (TINY + " --no-such-flag 1", "Pendulum-v1", 2, "no-such-flag"),  # tyro rejects the flag
-    (TINY, "NoSuchEnv-v0", 1, "unknown --env 'NoSuchEnv-v0'"),  # the script raises
-])
+@pytest.mark.parametrize(
+    "extra, env, returncode, in_log",
+    [
+        (TINY + " --no-such-flag 1", "Pendulum-v1", 2, "no-such-flag"),  # tyro rejects the flag
+        (TINY, "NoSuchEnv-v0", 1, "unknown --env 'NoSuchEnv-v0'"),  # the script raises
+    ],
+)
 def test_failing_run_is_reported_failed_with_its_return_code(tmp_path, capsys, extra, env, returncode, in_log):
     runs = str(tmp_path / "runs")
     args = benchmark.Args(algos=("sac_single",), envs=(env,), seeds=(1,), extra=extra, runs_dir=runs)
@@ -158,20 +212,57 @@ def test_a_failure_does_not_hide_the_other_runs(tmp_path):
     os.makedirs(scripts)
     fake_scripts(tmp_path / "scripts", code=0, names=("good",))
     fake_scripts(tmp_path / "scripts", code=3, names=("bad",))
-    args = benchmark.Args(algos=("bad", "good"), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir=str(tmp_path / "runs"))
+    args = benchmark.Args(
+        algos=("bad", "good"), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir=str(tmp_path / "runs")
+    )
     results = benchmark.run_local(benchmark.build_commands(args), 2, benchmark.log_paths(args), progress=False)
     assert [(r.status, r.returncode) for r in results] == [("FAILED", 3), ("FAILED", 3), ("ok", 0), ("ok", 0)]
     assert not benchmark.interrupted(results)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_interrupt_terminates_the_children_and_reports_every_run(tmp_path, signum):
+def tgkill(pid, tid, signum):
+    """Send `signum` to one thread of process `pid` (Linux), as the kernel may deliver a process's signal."""
+    if ctypes.CDLL(None, use_errno=True).tgkill(pid, tid, signum) != 0:
+        raise OSError(ctypes.get_errno(), f"tgkill({pid}, {tid}, {signum})")
+
+
+@pytest.mark.parametrize(
+    "signum, target",
+    [(signal.SIGINT, "process"), (signal.SIGTERM, "process"), (signal.SIGTERM, "worker thread")],
+)
+def test_interrupt_terminates_the_children_and_reports_every_run(tmp_path, signum, target):
+    # "worker thread": the kernel hands a process's signal to any thread that does not block it; Python's handler
+    # runs in the main thread only, so a runner whose main thread blocks without a timeout never sees it (the
+    # SIGTERM timeouts of this test under load, issue 13). tgkill delivers it to a worker thread every time.
     scripts = fake_scripts(tmp_path, sleep=120)
     runs = tmp_path / "runs"
     runner = subprocess.Popen(
-        [sys.executable, os.path.join(benchmark.REPO_DIR, "benchmark.py"), "--algos", "algo_a", "--envs", "e",
-         "--seeds", "1", "2", "3", "--workers", "2", "--scripts-dir", scripts, "--runs-dir", str(runs)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        [
+            sys.executable,
+            os.path.join(benchmark.REPO_DIR, "benchmark.py"),
+            "--algos",
+            "algo_a",
+            "--envs",
+            "e",
+            "--seeds",
+            "1",
+            "2",
+            "3",
+            "--workers",
+            "2",
+            "--scripts-dir",
+            scripts,
+            "--runs-dir",
+            str(runs),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        # SIGINT at its default, as in a terminal: a shell starts background jobs (`pytest &`, nohup) with SIGINT
+        # ignored, their children inherit that, and then no Python child raises KeyboardInterrupt (issue 13's
+        # timeouts of the [2] case, SIGINT, in a suite started in the background)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         pid_files = [runs / "1.pid", runs / "2.pid"]
@@ -180,8 +271,12 @@ def test_interrupt_terminates_the_children_and_reports_every_run(tmp_path, signu
                 break
             time.sleep(0.1)
         children = [int(p.read_text()) for p in pid_files]
-        runner.send_signal(signum)
-        out, err = runner.communicate(timeout=60)
+        if target == "process":
+            runner.send_signal(signum)
+        else:
+            workers = [int(tid) for tid in os.listdir(f"/proc/{runner.pid}/task") if int(tid) != runner.pid]
+            tgkill(runner.pid, workers[0], signum)
+        out, err = runner.communicate(timeout=30)  # the children sleep 120 s
     finally:
         if runner.poll() is None:
             runner.kill()
@@ -217,16 +312,34 @@ def test_slurm_backend_submits_one_job_per_run_with_the_same_commands(tmp_path, 
     monkeypatch.setitem(sys.modules, "submitit", types.SimpleNamespace(AutoExecutor=FakeExecutor))
     scripts = fake_scripts(tmp_path)
     monkeypatch.chdir(tmp_path)  # a relative --runs-dir, as typed on a login node
-    args = benchmark.Args(algos=("algo_a",), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir="runs", backend="slurm",
-                          slurm_partition="cpu", slurm_time_min=90, slurm_cpus=4, slurm_mem_gb=8)
+    args = benchmark.Args(
+        algos=("algo_a",),
+        envs=("e",),
+        seeds=(1, 2),
+        scripts_dir=scripts,
+        runs_dir="runs",
+        backend="slurm",
+        slurm_partition="cpu",
+        slurm_time_min=90,
+        slurm_cpus=4,
+        slurm_mem_gb=8,
+    )
     assert benchmark.main(args) == 0
     [executor] = executors
     assert (executor.folder, executor.cluster) == (os.path.join("runs", "slurm"), "slurm")
-    assert executor.parameters == {"name": "clas-benchmark", "timeout_min": 90, "cpus_per_task": 4, "mem_gb": 8, "nodes": 1,
-                                       "tasks_per_node": 1, "slurm_partition": "cpu"}
+    assert executor.parameters == {
+        "name": "clas-benchmark",
+        "timeout_min": 90,
+        "cpus_per_task": 4,
+        "mem_gb": 8,
+        "nodes": 1,
+        "tasks_per_node": 1,
+        "slurm_partition": "cpu",
+    }
     logs = [str(tmp_path / "runs" / "logs" / f"e__algo_a__{seed}.log") for seed in (1, 2)]
     assert [call[:3] for call in executor.calls] == [
-        (command, log, str(tmp_path)) for command, log in zip(benchmark.build_commands(args), logs)]
+        (command, log, str(tmp_path)) for command, log in zip(benchmark.build_commands(args), logs)
+    ]
     assert f"job 42_1: {shlex.join(benchmark.build_commands(args)[1])}" in capsys.readouterr().out
     # what a job does on the node, wherever Slurm starts it: the command from the submitting folder, output in the log
     monkeypatch.chdir("/")
@@ -290,7 +403,9 @@ def make_run_dir(runs, name, incomplete=False, steps=()):
     return str(path)
 
 
-def test_resume_skips_finished_runs_continues_interrupted_ones_from_their_newest_checkpoint_and_starts_the_rest(tmp_path, capsys):
+def test_resume_skips_finished_runs_continues_interrupted_ones_from_their_newest_checkpoint_and_starts_the_rest(
+    tmp_path, capsys
+):
     runs = tmp_path / "runs"
     finished = make_run_dir(runs, "e__algo_a__1__100", steps=(50, 100))
     make_run_dir(runs, "e__algo_a__2__100", incomplete=True, steps=(50,))  # an older attempt that got less far
@@ -298,15 +413,17 @@ def test_resume_skips_finished_runs_continues_interrupted_ones_from_their_newest
     make_run_dir(runs, "e__algo_a__3__100", incomplete=True)  # interrupted before its first checkpoint
     make_run_dir(runs, "e__other__4__100", steps=(50,))  # another --exp-name: not this grid's run
     scripts = fake_scripts(tmp_path)
-    args = benchmark.Args(algos=("algo_a",), envs=("e",), seeds=(1, 2, 3, 4), scripts_dir=scripts, runs_dir=str(runs),
-                          resume=True, dry_run=True)
+    args = benchmark.Args(
+        algos=("algo_a",), envs=("e",), seeds=(1, 2, 3, 4), scripts_dir=scripts, runs_dir=str(runs), resume=True, dry_run=True
+    )
     assert benchmark.main(args) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith(f"# skipped, finished in {finished}: ")
     assert lines[1].endswith(f"--resume {os.path.join(newest, 'checkpoints', 'step_150.pt')}")
     assert "--resume" not in lines[2] and "--resume" not in lines[3] and len(lines) == 4
     # the runs' own --exp-name names their directories: seed 4 under "other" finished
-    assert benchmark.resume_state(str(runs), ["x", "--exp-name", "other"], "algo_a", "e", 4) == ("skip", str(runs / "e__other__4__100"))
+    other = benchmark.resume_state(str(runs), ["x", "--exp-name", "other"], "algo_a", "e", 4)
+    assert other == ("skip", str(runs / "e__other__4__100"))
     assert benchmark.resume_state(str(tmp_path / "none"), [], "algo_a", "e", 1) == ("start", None)
 
 
@@ -322,8 +439,21 @@ def test_checkpoint_interval_reaches_every_run_and_must_be_positive(tmp_path):
 def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_grid(tmp_path):
     # two real sac_single runs of the toy task, one after the other; SIGTERM once the second has its first
     # checkpoint (the first has finished by then); --resume skips the first and continues the second
-    flags = ["--algos", "sac_single", "--envs", "cooperative-bar", "--seeds", "1", "2", "--workers", "1",
-             "--checkpoint-interval", "200", "--extra=" + TINY.replace("300", "2000", 1) + " --hidden-dim 16"]  # 1800 steps of margin after the first checkpoint
+    flags = [
+        "--algos",
+        "sac_single",
+        "--envs",
+        "cooperative-bar",
+        "--seeds",
+        "1",
+        "2",
+        "--workers",
+        "1",
+        # 2000 steps: 1800 of margin after the first checkpoint
+        "--checkpoint-interval",
+        "200",
+        "--extra=" + TINY.replace("300", "2000", 1) + " --hidden-dim 16",
+    ]
     command = [sys.executable, os.path.join(benchmark.REPO_DIR, "benchmark.py"), *flags]
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     subprocess.run(command + ["--runs-dir", str(whole)], check=True, capture_output=True, timeout=300)
@@ -344,7 +474,8 @@ def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_
     assert resumed.returncode == 0, resumed.stderr
     assert "| skipped (finished before) |" in resumed.stdout and "ok, resumed from step_" in resumed.stdout
     for seed in (1, 2):
-        (a,), (b,) = whole.glob(f"cooperative-bar__sac_single__{seed}__*"), parts.glob(f"cooperative-bar__sac_single__{seed}__*")
+        (a,) = whole.glob(f"cooperative-bar__sac_single__{seed}__*")
+        (b,) = parts.glob(f"cooperative-bar__sac_single__{seed}__*")
         assert not (b / "INCOMPLETE").exists()
         expected = scalars(str(a))
         assert expected["losses/qf1_loss"] and scalars(str(b)) == expected

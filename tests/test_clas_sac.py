@@ -14,10 +14,21 @@ import helpers
 from helpers import scalars
 
 KEYS = {
-    "charts/episodic_return", "charts/episodic_length", "charts/SPS",
-    "losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
-    "losses/actor_loss", "losses/alpha", "losses/alpha_loss",
-    "losses/elbo", "losses/reconstruction", "losses/reconstruction_mse", "losses/kl",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "losses/qf1_values",
+    "losses/qf2_values",
+    "losses/qf1_loss",
+    "losses/qf2_loss",
+    "losses/qf_loss",
+    "losses/actor_loss",
+    "losses/alpha",
+    "losses/alpha_loss",
+    "losses/elbo",
+    "losses/reconstruction",
+    "losses/reconstruction_mse",
+    "losses/kl",
 }
 # a made-up two-agent layout: o_1 = obs[0:5], o_2 = obs[5:10], o_c = obs[10:14]; u_1 = 3, u_2 = 2 entries
 LAYOUT = envs.Layout((envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 10), slice(3, 5))), slice(10, 14))
@@ -44,7 +55,9 @@ def test_latent_layout_partial_and_full():
     assert latent.shared_latent.tolist() == [5, 6, 7, 8, 9, 10]
     full = clas_sac.LatentLayout(LAYOUT, "full", latent_shared_dim=4)
     assert full.policy_sizes == [4] and full.policy_obs[0].tolist() == list(range(14))
-    assert all(o.tolist() == list(range(14)) and v.tolist() == [0, 1, 2, 3] for o, v in zip(full.decoder_obs, full.decoder_latent))
+    assert all(
+        o.tolist() == list(range(14)) and v.tolist() == [0, 1, 2, 3] for o, v in zip(full.decoder_obs, full.decoder_latent)
+    )
 
 
 def test_kl_closed_form_matches_monte_carlo_between_tanh_gaussians():
@@ -55,8 +68,9 @@ def test_kl_closed_form_matches_monte_carlo_between_tanh_gaussians():
     # E_q[log q(v) - log p(v)] with v = tanh(x): densities in v-space, Jacobians included
     x = mean_q + log_std_q.exp() * torch.randn(200_000, 4, 3)
     v = torch.tanh(x)
-    monte_carlo = (clas_sac.tanh_gaussian_log_prob(v, mean_q, log_std_q)
-                   - clas_sac.tanh_gaussian_log_prob(v, mean_p, log_std_p)).mean(0)
+    monte_carlo = (
+        clas_sac.tanh_gaussian_log_prob(v, mean_q, log_std_q) - clas_sac.tanh_gaussian_log_prob(v, mean_p, log_std_p)
+    ).mean(0)
     assert closed.min() > 0.05  # the pairs differ: the comparison below can fail
     torch.testing.assert_close(monte_carlo, closed, rtol=0.03, atol=0.01)
     assert torch.equal(clas_sac.gaussian_kl(mean_q, log_std_q, mean_q, log_std_q), torch.zeros(4))
@@ -160,7 +174,9 @@ def test_masking_the_shared_latent_changes_the_decoded_action():
 @pytest.mark.parametrize("observability", ["partial", "full"])
 @pytest.mark.parametrize("task", envs.TASK_IDS)
 def test_short_run_on_every_task_reaches_sac_and_round_trips(tmp_path, task, observability):
-    args = tiny_args(tmp_path, env=task, observability=observability, save_model=True, eval_frequency=120, max_episode_steps=20)
+    args = tiny_args(
+        tmp_path, env=task, observability=observability, save_model=True, eval_frequency=120, max_episode_steps=20
+    )
     run_dir = clas_sac.main(args)
     logs = scalars(run_dir, without=())
     assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
@@ -208,15 +224,18 @@ def test_save_latents_writes_the_evaluation_episode(tmp_path):
     assert np.abs(trace["latent"]).max() < 1 and np.abs(trace["action"]).max() <= 1
 
 
-@pytest.mark.parametrize("overrides, message", [
-    ({"env": "Pendulum-v1"}, r"--env 'Pendulum-v1' has no multi-agent layout.*dual-arm-lift"),
-    ({"warmup_steps": 120}, r"--warmup-steps must be in \[0, --total-timesteps=120\), got 120"),
-    ({"observability": "full", "latent_agent_dim": 4}, r"--latent-agent-dim=4 .* only with --observability partial"),
-    ({"latent_shared_dim": 0}, r"--latent-shared-dim must be positive, got 0"),
-    ({"kl_weight": -1.0}, r"--kl-weight >= 0"),
-    ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
-    ({"num_envs": 7}, r"--total-timesteps=120 must be a multiple of --num-envs=7"),
-])
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"env": "Pendulum-v1"}, r"--env 'Pendulum-v1' has no multi-agent layout.*dual-arm-lift"),
+        ({"warmup_steps": 120}, r"--warmup-steps must be in \[0, --total-timesteps=120\), got 120"),
+        ({"observability": "full", "latent_agent_dim": 4}, r"--latent-agent-dim=4 .* only with --observability partial"),
+        ({"latent_shared_dim": 0}, r"--latent-shared-dim must be positive, got 0"),
+        ({"kl_weight": -1.0}, r"--kl-weight >= 0"),
+        ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
+        ({"num_envs": 7}, r"--total-timesteps=120 must be a multiple of --num-envs=7"),
+    ],
+)
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         clas_sac.main(tiny_args(tmp_path, **overrides))
@@ -240,7 +259,6 @@ def test_evaluation_does_not_change_training(tmp_path):
     assert with_eval == without_eval
 
 
-
 def test_prior_kl_is_each_policys_kl_to_the_prior_differentiable_in_the_policy_only():
     latent, policy, model = modules()
     obs = torch.randn(8, OBS_DIM)
@@ -262,6 +280,20 @@ def test_prior_kl_is_each_policys_kl_to_the_prior_differentiable_in_the_policy_o
         torch.testing.assert_close(kl[:, k].detach(), estimate, rtol=0.1, atol=0.1)
     kl.sum().backward()
     assert all(p.grad is not None for p in policy.parameters()) and all(p.grad is None for p in model.priors.parameters())
+
+
+def test_get_action_with_kl_to_returns_the_same_sample_and_the_kl_in_place_of_log_pi():
+    # the loop's --latent-regularizer prior path: one forward pass gives the sample and KL(pi_k || p_k)
+    latent, policy, model = modules()
+    obs = torch.randn(8, OBS_DIM)
+    torch.manual_seed(3)
+    v, log_pi, mean = policy.get_action(obs)
+    torch.manual_seed(3)
+    v_kl, kl, mean_kl = policy.get_action(obs, kl_to=model.prior_kl)
+    torch.testing.assert_close(v_kl, v)
+    torch.testing.assert_close(mean_kl, mean)
+    torch.testing.assert_close(kl, model.prior_kl(obs, *policy.gaussians(obs)))
+    assert not torch.allclose(kl, log_pi)
 
 
 def test_the_prior_regularizer_alone_pulls_saturated_latent_policies_back_onto_the_prior():
@@ -299,13 +331,31 @@ def test_the_prior_regularizer_alone_pulls_saturated_latent_policies_back_onto_t
 
 def test_a_checkpoint_from_before_the_flags_resumes_only_with_the_behaviour_it_ran(tmp_path):
     # written before --latent-regularizer and --actor-trains-decoders existed: the entropy bonus, decoders in the actor loss
-    run_dir = clas_sac.main(tiny_args(tmp_path / "a", save_model=True, latent_regularizer="entropy", actor_trains_decoders=True,
-                                      total_timesteps=60, warmup_steps=30))
+    run_dir = clas_sac.main(
+        tiny_args(
+            tmp_path / "a",
+            save_model=True,
+            latent_regularizer="entropy",
+            actor_trains_decoders=True,
+            total_timesteps=60,
+            warmup_steps=30,
+        )
+    )
     checkpoint = torch.load(os.path.join(run_dir, "checkpoints", "step_60.pt"), weights_only=False)
     del checkpoint["args"]["latent_regularizer"], checkpoint["args"]["actor_trains_decoders"]
     old = str(tmp_path / "old.pt")
     torch.save(checkpoint, old)
-    with pytest.raises(ValueError, match=r"flags differ from the checkpoint's run .*'latent_regularizer': \('entropy', 'prior'\)"):
+    with pytest.raises(
+        ValueError, match=r"flags differ from the checkpoint's run .*'latent_regularizer': \('entropy', 'prior'\)"
+    ):
         clas_sac.main(tiny_args(tmp_path / "b", resume=old, total_timesteps=90, warmup_steps=30))
-    clas_sac.main(tiny_args(tmp_path / "c", resume=old, total_timesteps=90, warmup_steps=30, latent_regularizer="entropy",
-                            actor_trains_decoders=True))
+    clas_sac.main(
+        tiny_args(
+            tmp_path / "c",
+            resume=old,
+            total_timesteps=90,
+            warmup_steps=30,
+            latent_regularizer="entropy",
+            actor_trains_decoders=True,
+        )
+    )

@@ -21,9 +21,17 @@ import envs
 from helpers import assert_each_env_rows_chain, only_after, scalars, tiny_args, write
 
 KEYS = {
-    "charts/episodic_return", "charts/episodic_length", "charts/SPS",
-    "losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
-    "losses/actor_loss", "losses/alpha", "losses/alpha_loss",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "losses/qf1_values",
+    "losses/qf2_values",
+    "losses/qf1_loss",
+    "losses/qf2_loss",
+    "losses/qf_loss",
+    "losses/actor_loss",
+    "losses/alpha",
+    "losses/alpha_loss",
 }
 LATENT_KEYS = KEYS | {"losses/elbo", "losses/reconstruction", "losses/reconstruction_mse", "losses/kl"}
 NAMES = {"sac_sharedq": "SHARED_Q", "sac_fulldec": "FULL_DEC"}  # the names the scripts' errors use
@@ -44,7 +52,9 @@ def test_short_run_on_every_task_reaches_updates_and_logs_every_key(tmp_path, ta
     run_dir = multi.main(tiny_args(multi, tmp_path, env=task, eval_frequency=120))
     logs = scalars(run_dir, without=())
     n_agents = 4 if task == "four-arm-lift" else 2
-    assert KEYS | {"eval/episodic_return", "eval/success_rate"} | {f"losses/alpha_agent{i}" for i in range(n_agents)} <= set(logs)
+    assert KEYS | {"eval/episodic_return", "eval/success_rate"} | {f"losses/alpha_agent{i}" for i in range(n_agents)} <= set(
+        logs
+    )
     assert f"losses/alpha_agent{n_agents}" not in logs
     assert [s for s, _ in logs["charts/episodic_return"]] == [30, 60, 90, 120]
     assert [s for s, _ in logs["losses/actor_loss"]] == [100]  # updates start after step 60
@@ -154,26 +164,48 @@ def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path, two_env_run,
 
 def test_project_task_runs_with_two_envs(tmp_path, multi):
     # the asymmetric task: the agents' unequal observation and action slices, cut from a batch of two
-    args = tiny_args(multi, tmp_path, env="dual-arm-lift-asym", num_envs=2, total_timesteps=100, learning_starts=50, max_episode_steps=25,
-                     eval_frequency=100)
+    args = tiny_args(
+        multi,
+        tmp_path,
+        env="dual-arm-lift-asym",
+        num_envs=2,
+        total_timesteps=100,
+        learning_starts=50,
+        max_episode_steps=25,
+        eval_frequency=100,
+    )
     logs = scalars(multi.main(args), without=())
     assert KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
     assert [s for s, _ in logs["charts/episodic_return"]] == [50, 50, 100, 100]
     assert all(math.isfinite(v) for events in logs.values() for _, v in events)
 
 
-@pytest.mark.parametrize("case", [
-    "gymnasium id", "unknown env", "learning never starts", "no hidden units", "other algorithm", "other task",
-    "no envs", "steps not a multiple of envs",
-])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "gymnasium id",
+        "unknown env",
+        "learning never starts",
+        "no hidden units",
+        "other algorithm",
+        "other task",
+        "no envs",
+        "steps not a multiple of envs",
+    ],
+)
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, dual_lift_run, multi, case):
     good = os.path.join(dual_lift_run[0], "checkpoints", "step_60.pt")
     overrides, message = {
-        "gymnasium id": ({"env": "Pendulum-v1"},
-                         rf"--env 'Pendulum-v1' has no multi-agent layout: {NAMES[multi.ALGORITHM]} needs one of the project's tasks "
-                         r"dual-arm-peg-in-hole, dual-arm-lift, four-arm-lift, dual-arm-lift-asym"),
+        "gymnasium id": (
+            {"env": "Pendulum-v1"},
+            rf"--env 'Pendulum-v1' has no multi-agent layout: {NAMES[multi.ALGORITHM]} needs one of the project's tasks "
+            r"dual-arm-peg-in-hole, dual-arm-lift, four-arm-lift, dual-arm-lift-asym",
+        ),
         "unknown env": ({"env": "no-such-task"}, r"--env 'no-such-task' has no multi-agent layout"),
-        "learning never starts": ({"learning_starts": 120}, r"--learning-starts must be in \[0, --total-timesteps=120\), got 120"),
+        "learning never starts": (
+            {"learning_starts": 120},
+            r"--learning-starts must be in \[0, --total-timesteps=120\), got 120",
+        ),
         "no hidden units": ({"hidden_dim": 0}, r"--hidden-dim must be positive, got 0"),
         "other algorithm": (
             {"resume": write(tmp_path / "single.pt", {"algorithm": "sac_single", "format": 1, "env_id": "dual-arm-lift"})},
@@ -218,7 +250,9 @@ def test_latent_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path, laten
     assert scalars(again) == scalars(full)
     # the first step at or after 50 at which both environments end an episode: 80, after the warm-up
     assert sorted(os.listdir(os.path.join(full, "checkpoints"))) == ["step_120.pt", "step_80.pt"]
-    resumed = latent.main(tiny_args(latent, tmp_path / "resumed", **common, resume=os.path.join(full, "checkpoints", "step_80.pt")))
+    resumed = latent.main(
+        tiny_args(latent, tmp_path / "resumed", **common, resume=os.path.join(full, "checkpoints", "step_80.pt"))
+    )
     expected = only_after(scalars(full), 80)
     assert expected["charts/episodic_return"] and expected["losses/actor_loss"] and expected["losses/elbo"]
     assert expected["eval/episodic_return"]
@@ -228,8 +262,9 @@ def test_latent_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path, laten
 def test_warmup_trains_only_the_latent_model(tmp_path, latent):
     # checkpoints at the episode ends 30, 60 (both in the warm-up), 90 and 120
     run_dir = latent.main(tiny_args(latent, tmp_path, save_model=True, save_interval=30))
-    ckpt = {s: latent.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{s}.pt"), "dual-arm-lift")
-            for s in (30, 60, 90)}
+    ckpt = {
+        s: latent.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{s}.pt"), "dual-arm-lift") for s in (30, 60, 90)
+    }
 
     def same(name, a, b):
         return all(torch.equal(x, y) for x, y in zip(ckpt[a][name].values(), ckpt[b][name].values()))
@@ -238,4 +273,6 @@ def test_warmup_trains_only_the_latent_model(tmp_path, latent):
         assert same(name, 30, 60), name  # warm-up: untouched
         assert not same(name, 60, 90), name  # after it: trained
     assert not same("model", 30, 60) and not same("model", 60, 90)  # the latent model trains throughout
-    assert torch.equal(ckpt[60]["log_alpha"], ckpt[30]["log_alpha"]) and not torch.equal(ckpt[90]["log_alpha"], ckpt[60]["log_alpha"])
+    assert torch.equal(ckpt[60]["log_alpha"], ckpt[30]["log_alpha"]) and not torch.equal(
+        ckpt[90]["log_alpha"], ckpt[60]["log_alpha"]
+    )

@@ -26,8 +26,11 @@ OBS_DIM, ACT_DIM, STD = 8, 4, 0.05
 
 def stub_env():
     space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
-    return types.SimpleNamespace(observation_space=gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
-                                 action_space=space, unwrapped=types.SimpleNamespace(layout=LAYOUT))
+    return types.SimpleNamespace(
+        observation_space=gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
+        action_space=space,
+        unwrapped=types.SimpleNamespace(layout=LAYOUT),
+    )
 
 
 def filled_buffer(module, rows=200, saturated_every=4):
@@ -36,8 +39,13 @@ def filled_buffer(module, rows=200, saturated_every=4):
     g = torch.Generator().manual_seed(0)
     actions = torch.full((rows, ACT_DIM), 0.5)
     actions.view(-1)[::saturated_every] = 0.99
-    rb.add(torch.randn(rows, OBS_DIM, generator=g), torch.randn(rows, OBS_DIM, generator=g), actions,
-           torch.zeros(rows), torch.zeros(rows))
+    rb.add(
+        torch.randn(rows, OBS_DIM, generator=g),
+        torch.randn(rows, OBS_DIM, generator=g),
+        actions,
+        torch.zeros(rows),
+        torch.zeros(rows),
+    )
     return rb
 
 
@@ -97,7 +105,7 @@ def test_clas_decoders_that_ignore_the_latent_have_no_gain_and_no_spread():
     assert set(out) >= {f"entropy_policy{k}" for k in range(3)}
     with torch.no_grad():  # the decoders' first layer reads (o_i, o_c, v_i, v_c): zero the latent's columns
         for decoder, obs in zip(model.decoders, latent.decoder_obs):
-            decoder.net[0].weight[:, len(obs):] = 0.0
+            decoder.net[0].weight[:, len(obs) :] = 0.0
     out = clas_sac.latent_diagnostics(policy, model, rb, seed=1)
     assert out["decoder_gain_policy"] == 0.0 and out["decoder_gain_posterior"] == 0.0 and out["action_spread"] == 0.0
 
@@ -121,7 +129,9 @@ def test_laser_decoder_that_ignores_the_latent_has_no_gain():
     model = laser_sac.LatentActionModel(OBS_DIM, env.action_space, ACT_DIM, 16, 16, decoder_std=0.1)
     rb = filled_buffer(laser_sac)
     out = laser_sac.latent_diagnostics(policy, model, rb, seed=1)
-    assert out["decoder_gain_policy"] > 0.01 and out["action_spread"] > 1e-3 and out["saturated_fraction"] == pytest.approx(0.25)
+    assert (
+        out["decoder_gain_policy"] > 0.01 and out["action_spread"] > 1e-3 and out["saturated_fraction"] == pytest.approx(0.25)
+    )
     with torch.no_grad():
         model.decoder.net[0].weight[:, OBS_DIM:] = 0.0  # the decoder reads (o, v)
     out = laser_sac.latent_diagnostics(policy, model, rb, seed=1)
@@ -134,6 +144,8 @@ def test_runs_log_the_diagnostics(tmp_path, module):
     logged = {tag for tag in scalars(run) if tag.startswith("diagnostics/")}
     expected = {"diagnostics/entropy_policy0", "diagnostics/action_spread", "diagnostics/saturated_fraction"}
     if module in (laser_sac, clas_sac):
-        expected |= {f"diagnostics/{k}" for k in ("decoder_gain_policy", "decoder_gain_posterior",
-                                                   "reconstruction_mse_recent", "reconstruction_mse_old")}
+        expected |= {
+            f"diagnostics/{k}"
+            for k in ("decoder_gain_policy", "decoder_gain_posterior", "reconstruction_mse_recent", "reconstruction_mse_old")
+        }
     assert expected <= logged

@@ -34,7 +34,10 @@ def test_a_run_that_diverges_stops_naming_the_step_and_keeps_its_good_checkpoint
     monkeypatch.setattr(envs.CooperativeBar, "step", step)
     module = importlib.import_module(script)
     args = toy_args(module, tmp_path, total_timesteps=400, save_model=True, save_interval=100)
-    with pytest.raises(FloatingPointError, match=r"^(step \d+: (losses|diagnostics)/\S+ is nan|\S+ not saved: \S+ holds values that are not finite)"):
+    with pytest.raises(
+        FloatingPointError,
+        match=r"^(step \d+: (losses|diagnostics)/\S+ is nan|\S+ not saved: \S+ holds values that are not finite)",
+    ):
         module.main(args)
     (run_dir,) = glob.glob(os.path.join(tmp_path, "*"))
     assert os.path.exists(os.path.join(run_dir, "INCOMPLETE"))

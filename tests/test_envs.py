@@ -1,6 +1,10 @@
-"""The tasks of envs.py: API, layout, seeding, attachment, reward, controller, disturbance, errors."""
+"""The tasks of envs.py (robosuite_tasks.py, robosuite_fix.py): API, layout, seeding, attachment, reward, controller,
+disturbance, errors, and that `import envs` leaves robosuite out until a robosuite task is made."""
 
 import functools
+import pathlib
+import subprocess
+import sys
 
 import gymnasium as gym
 import mujoco
@@ -14,7 +18,7 @@ LIFT_TASKS = ("dual-arm-lift", "four-arm-lift", "dual-arm-lift-asym")
 ATTACH_TOLERANCE = 0.003  # m: grip site to handle site; measured 0.3-0.8 mm under random actions
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make(task, **options):
     """One env per task and options for the whole module: building one costs 1-3 s."""
     return gym.make(task, **options)
@@ -23,10 +27,15 @@ def make(task, **options):
 def handle_distances(sim_env):
     """Distance from each robot's grip site to its pot handle's site, m."""
     data, model = sim_env.sim.data, sim_env.sim.model
-    return np.array([
-        np.linalg.norm(data.site_xpos[model.site_name2id(robot.gripper["right"].important_sites["grip_site"])]
-                       - data.site_xpos[model.site_name2id(sim_env.pot.important_sites[f"handle{i}"])])
-        for i, robot in enumerate(sim_env.robots)])
+    return np.array(
+        [
+            np.linalg.norm(
+                data.site_xpos[model.site_name2id(robot.gripper["right"].important_sites["grip_site"])]
+                - data.site_xpos[model.site_name2id(sim_env.pot.important_sites[f"handle{i}"])]
+            )
+            for i, robot in enumerate(sim_env.robots)
+        ]
+    )
 
 
 def lift_action(sim_env, lifting, yielding=False, speed=0.15):
@@ -138,8 +147,12 @@ def test_lift_reward_from_constructed_pot_states(task):
     resting = sim_env.sim.data.get_joint_qpos(joint).copy()
     table_z = sim_env.sim.data.site_xpos[sim_env.table_top_id][2]
     tilt15 = np.array([np.cos(np.deg2rad(7.5)), np.sin(np.deg2rad(7.5)), 0, 0])  # wxyz, 15 degrees about x
-    for height, quat, expected in [(0.0, (1, 0, 0, 0), 0.0), (0.2, tilt15, 0.0),
-                                   (0.2, (1, 0, 0, 0), 0.5), (0.4, (1, 0, 0, 0), 1.0)]:
+    for height, quat, expected in [
+        (0.0, (1, 0, 0, 0), 0.0),
+        (0.2, tilt15, 0.0),
+        (0.2, (1, 0, 0, 0), 0.5),
+        (0.4, (1, 0, 0, 0), 1.0),
+    ]:
         qpos = resting.copy()
         qpos[2] = table_z + sim_env.pot.top_offset[2] + height  # pot centre above the table surface
         qpos[3:] = quat
@@ -199,8 +212,9 @@ def test_joint_velocity_controller_tracks_a_constant_command():
 
 
 def test_upstream_joint_velocity_controller_is_still_broken():
-    """Canary: when this fails, robosuite fixed JointVelocityController; delete envs' workaround."""
+    """Canary: when this fails, robosuite fixed JointVelocityController; delete robosuite_fix.py (its docstring says how)."""
     from robosuite.controllers.parts.generic.joint_vel import JointVelocityController
+
     sim_env = make("dual-arm-lift").unwrapped.sim_env
     params = dict(sim_env.robots[0].composite_controller.part_controller_config["right"])
     with pytest.raises(AttributeError, match="torque_compensation"):
@@ -230,7 +244,7 @@ def test_disturbance_moves_the_pot_only_inside_the_window():
     assert magnitudes.min() >= 300.0 and magnitudes.max() <= 350.0
     assert len(np.unique(np.sign(forces[1][inside, :3]))) == 2  # random signs
     np.testing.assert_array_equal(pots[0][:lo], pots[1][:lo])  # same rollout until the force starts
-    assert np.linalg.norm(pots[0][lo + 5:] - pots[1][lo + 5:], axis=1).max() > 0.02  # m
+    assert np.linalg.norm(pots[0][lo + 5 :] - pots[1][lo + 5 :], axis=1).max() > 0.02  # m
 
 
 def test_asymmetric_task_action_sizes():
@@ -242,14 +256,17 @@ def test_asymmetric_task_action_sizes():
     assert env.action_space.shape == (13,)
 
 
-@pytest.mark.parametrize("kwargs, words", [
-    (dict(task="dual-arm-lfit"), ["'dual-arm-lfit'", "four-arm-lift", "dual-arm-peg-in-hole"]),
-    (dict(task="dual-arm-lift", force_range=(100.0, 50.0)), ["(100.0, 50.0)", "lo <= hi"]),
-    (dict(task="dual-arm-lift", force_range=(-10.0, 50.0)), ["(-10.0, 50.0)", "0 <= lo"]),
-    (dict(task="four-arm-lift", robots=("Panda", "Panda")), ["4 robots", "got 2"]),
-    (dict(task="dual-arm-lift", robots=("Panda", "Pnada")), ["Pnada", "Sawyer"]),
-    (dict(task="dual-arm-peg-in-hole", force_range=(0.0, 50.0)), ["lift tasks only"]),
-])
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        (dict(task="dual-arm-lfit"), ["'dual-arm-lfit'", "four-arm-lift", "dual-arm-peg-in-hole"]),
+        (dict(task="dual-arm-lift", force_range=(100.0, 50.0)), ["(100.0, 50.0)", "lo <= hi"]),
+        (dict(task="dual-arm-lift", force_range=(-10.0, 50.0)), ["(-10.0, 50.0)", "0 <= lo"]),
+        (dict(task="four-arm-lift", robots=("Panda", "Panda")), ["4 robots", "got 2"]),
+        (dict(task="dual-arm-lift", robots=("Panda", "Pnada")), ["Pnada", "Sawyer"]),
+        (dict(task="dual-arm-peg-in-hole", force_range=(0.0, 50.0)), ["lift tasks only"]),
+    ],
+)
 def test_bad_input_gives_one_clear_error(kwargs, words):
     with pytest.raises(ValueError) as error:
         envs.RobosuiteTask(**kwargs)
@@ -261,6 +278,37 @@ def test_registered_with_gymnasium():
     env = make("four-arm-lift")
     assert env.spec.id == "four-arm-lift" and env.spec.max_episode_steps == envs.HORIZON
     assert set(envs.TASK_IDS) <= set(gym.registry)
+    assert env.unwrapped.substeps == 25  # 2 ms physics steps per 50 ms control step
+
+
+def test_import_envs_leaves_robosuite_out_until_a_robosuite_task_is_made():
+    # a fresh interpreter: this one has imported robosuite already
+    code = """
+import sys
+import gymnasium as gym
+import envs
+heavy = lambda: [m for m in ("robosuite", "mujoco") if m in sys.modules]
+assert not heavy(), f"import envs imported {heavy()}"
+gym.make("Pendulum-v1").reset(seed=0)
+gym.make("cooperative-bar").reset(seed=0)
+assert not heavy(), f"a numpy task imported {heavy()}"
+gym.make("dual-arm-peg-in-hole").reset(seed=0)
+assert heavy() == ["robosuite", "mujoco"] and envs.RobosuiteTask.__module__ == "robosuite_tasks"
+"""
+    root = pathlib.Path(envs.__file__).parent
+    result = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+
+
+def test_a_task_builds_in_a_spawned_vector_env_worker():
+    # a spawned worker starts with gymnasium's ids only: "envs:<id>" imports envs there, the entry point robosuite_tasks
+    vec_env = gym.vector.AsyncVectorEnv([functools.partial(gym.make, "envs:dual-arm-peg-in-hole")], context="spawn")
+    try:
+        obs, _ = vec_env.reset(seed=0)
+        np.testing.assert_array_equal(obs[0], make("dual-arm-peg-in-hole").reset(seed=0)[0])
+        assert vec_env.step(np.zeros((1, 14)))[0].shape == (1, make("dual-arm-peg-in-hole").observation_space.shape[0])
+    finally:
+        vec_env.close()
 
 
 def test_render_rgb_array():
@@ -272,8 +320,21 @@ def test_render_rgb_array():
 
 
 # fields of the compiled model that the peg's radius changes (found by comparing two rebuilt models)
-PEG_MODEL_FIELDS = ("geom_size", "geom_rbound", "geom_aabb", "bvh_aabb", "body_mass", "body_inertia", "body_subtreemass",
-                    "body_invweight0", "dof_M0", "dof_invweight0", "actuator_acc0", "cam_poscom0", "light_poscom0")
+PEG_MODEL_FIELDS = (
+    "geom_size",
+    "geom_rbound",
+    "geom_aabb",
+    "bvh_aabb",
+    "body_mass",
+    "body_inertia",
+    "body_subtreemass",
+    "body_invweight0",
+    "dof_M0",
+    "dof_invweight0",
+    "actuator_acc0",
+    "cam_poscom0",
+    "light_poscom0",
+)
 
 
 def test_peg_soft_reset_draws_the_radius_a_rebuild_would():
@@ -288,7 +349,9 @@ def test_peg_soft_reset_draws_the_radius_a_rebuild_would():
         np.testing.assert_array_equal(obs_soft, obs_rebuilt)  # the joints' noise follows the radius's draws
         m_rebuilt, m_soft = rebuilt.unwrapped.sim_env.sim.model._model, soft.unwrapped.sim_env.sim.model._model
         for field in PEG_MODEL_FIELDS:
-            np.testing.assert_allclose(getattr(m_soft, field), getattr(m_rebuilt, field), rtol=1e-12, atol=1e-15, err_msg=field)
+            np.testing.assert_allclose(
+                getattr(m_soft, field), getattr(m_rebuilt, field), rtol=1e-12, atol=1e-15, err_msg=field
+            )
         # float-level differences in the derived constants, grown by the contacts. Measured over 10 seeds x 500
         # random steps: observations within 1.8e-4 of the rebuilt model's, rewards 1.3e-6, returns 1.5e-7 relative
         rng = np.random.default_rng(seed)
@@ -306,11 +369,12 @@ def test_stock_robosuite_task_is_robosuites_own_with_the_benchmarks_observation(
     sim_env = env.unwrapped.sim_env
     assert type(sim_env).__name__ == "TwoArmPegInHole" and sim_env.reward_shaping and not sim_env.hard_reset
     assert [type(r.composite_controller.part_controllers["right"]).__name__ for r in sim_env.robots] == [
-        "OperationalSpaceController"] * 2
+        "OperationalSpaceController"
+    ] * 2
     # robosuite 1.0's observation: object-state (17) + per Panda sin, cos, joint velocities (7 each), eef pose (7)
     assert env.observation_space.shape == (17 + 2 * 28,) and env.action_space.shape == (12,)
     obs, info = env.reset(seed=5)
-    robot0 = obs[17:17 + 28]
+    robot0 = obs[17 : 17 + 28]
     np.testing.assert_allclose(robot0[:7] ** 2 + robot0[7:14] ** 2, 1.0, rtol=1e-5)  # sin^2 + cos^2
     np.testing.assert_array_equal(env.reset(seed=5)[0], obs)
     assert not np.array_equal(env.reset(seed=6)[0], obs)

@@ -1,4 +1,5 @@
-"""evaluate.py on checkpoints of tiny training runs: sweep, masking, latent analysis, coordination, video."""
+"""evaluate.py on checkpoints of tiny training runs: sweep, masking, latent analysis, coordination, video, and the
+training evaluation's logged returns reproduced."""
 
 import csv
 import importlib
@@ -12,7 +13,7 @@ import torch
 import clas_sac
 import evaluate
 import sac_single
-from helpers import toy_args
+from helpers import scalars, toy_args
 
 TASK = "dual-arm-lift"
 
@@ -20,8 +21,17 @@ TASK = "dual-arm-lift"
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory):
     runs = str(tmp_path_factory.mktemp("runs"))
-    common = dict(env=TASK, total_timesteps=60, batch_size=16, hidden_dim=32, max_episode_steps=20,
-                  eval_frequency=0, save_model=True, runs_dir=runs)
+    common = dict(
+        env=TASK,
+        total_timesteps=60,
+        batch_size=16,
+        hidden_dim=32,
+        max_episode_steps=20,
+        eval_frequency=60,
+        eval_episodes=2,
+        save_model=True,
+        runs_dir=runs,
+    )  # one evaluation, at the end
     single = sac_single.main(sac_single.Args(learning_starts=30, **common))
     clas = clas_sac.main(clas_sac.Args(warmup_steps=30, model_hidden_dim=32, **common))
     return [os.path.join(run, "checkpoints", "step_60.pt") for run in (single, clas)]
@@ -35,7 +45,11 @@ def run(tmp_path, checkpoints, **flags):
 def test_sweep_writes_one_row_per_range_and_checkpoint(tmp_path, checkpoints):
     rows = run(tmp_path, checkpoints, sweep=True, force_ranges=("none", "300,350"))["sweep"]
     assert [(r["checkpoint"], r["force_range"]) for r in rows] == [
-        ("sac_single", "none"), ("clas_sac", "none"), ("sac_single", "[300, 350]"), ("clas_sac", "[300, 350]")]
+        ("sac_single", "none"),
+        ("clas_sac", "none"),
+        ("sac_single", "[300, 350]"),
+        ("clas_sac", "[300, 350]"),
+    ]
     with open(tmp_path / "out" / "sweep.csv") as f:
         written = list(csv.DictReader(f))
     assert len(written) == 4 and all(0.0 <= float(r["success_rate"]) <= 1.0 for r in written)
@@ -46,7 +60,15 @@ def test_sweep_writes_one_row_per_range_and_checkpoint(tmp_path, checkpoints):
 
 def test_default_sweep_is_the_papers_eight_ranges():
     assert [evaluate.range_label(r) for r in evaluate.parse_ranges(())] == [
-        "none", "[0, 50]", "[50, 100]", "[100, 150]", "[150, 200]", "[200, 250]", "[250, 300]", "[300, 350]"]
+        "none",
+        "[0, 50]",
+        "[50, 100]",
+        "[100, 150]",
+        "[150, 200]",
+        "[200, 250]",
+        "[250, 300]",
+        "[300, 350]",
+    ]
 
 
 def test_masking_ablation_runs_both_settings(tmp_path, checkpoints):
@@ -86,13 +108,16 @@ def test_video_has_a_frame_per_step(tmp_path, checkpoints):
     video.release()
 
 
-@pytest.mark.parametrize("flags, message", [
-    (dict(env="four-arm-lift", sweep=True), r"for env 'dual-arm-lift', expected 'four-arm-lift'"),
-    (dict(mask=True), r"--mask and --latents are CLAS-only: .* is a sac_single checkpoint"),
-    (dict(latents=True), r"CLAS-only"),
-    (dict(), r"nothing to do"),
-    (dict(sweep=True, force_ranges=("300-350",)), r"'300-350': expected LO,HI"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (dict(env="four-arm-lift", sweep=True), r"for env 'dual-arm-lift', expected 'four-arm-lift'"),
+        (dict(mask=True), r"--mask and --latents are CLAS-only: .* is a sac_single checkpoint"),
+        (dict(latents=True), r"CLAS-only"),
+        (dict(), r"nothing to do"),
+        (dict(sweep=True, force_ranges=("300-350",)), r"'300-350': expected LO,HI"),
+    ],
+)
 def test_bad_requests_give_one_clear_error(tmp_path, checkpoints, flags, message):
     with pytest.raises(ValueError, match=message):
         run(tmp_path, checkpoints[:1], **flags)
@@ -169,3 +194,33 @@ def test_every_scripts_deterministic_policy_draws_no_noise(tmp_path, script):
     np.testing.assert_array_equal(first, second)  # the mean action: the same every call
     assert torch.equal(torch.get_rng_state(), state)  # and no draw from torch's random stream
     assert env.action_space.contains(np.asarray(first, dtype=np.float32))
+
+
+@pytest.mark.parametrize("script", ["sac_single", "clas_sac"])
+def test_evaluating_a_checkpoint_reproduces_the_return_its_run_logged_at_that_step(tmp_path, script):
+    module = importlib.import_module(script)
+    # an evaluation every 50 steps, a checkpoint at every episode end: both at the steps where an episode ends on one
+    run_dir = module.main(toy_args(module, tmp_path, eval_frequency=50, eval_episodes=3, save_model=True, save_interval=1))
+    logs, compared = scalars(run_dir), []
+    success = dict(logs["eval/success_rate"])
+    for step, logged in logs["eval/episodic_return"]:
+        path = os.path.join(run_dir, "checkpoints", f"step_{step}.pt")
+        if not os.path.exists(path):
+            continue
+        loaded, checkpoint = evaluate.load(path)
+        traces = evaluate.play(loaded, checkpoint, evaluate.make_env("cooperative-bar"), evaluate.Args((), episodes=3))
+        returns = [t["return"] for t in traces]
+        assert len(set(returns)) > 1  # three different episodes
+        assert np.mean(returns) == pytest.approx(logged, rel=1e-6, abs=1e-6), step  # TensorBoard stores a float32
+        assert np.mean([t["success"] for t in traces]) == pytest.approx(success[step]), step
+        compared.append(step)
+    assert 300 in compared and min(compared) <= 100  # after and before the updates start (step 100)
+
+
+def test_evaluating_a_project_tasks_checkpoint_reproduces_its_runs_last_logged_return(checkpoints):
+    for path in checkpoints:  # dual-arm-lift: robosuite's seeded reset, as the training evaluation's env
+        module, checkpoint = evaluate.load(path)
+        [(step, logged)] = scalars(os.path.dirname(os.path.dirname(path)))["eval/episodic_return"]
+        env = evaluate.make_env(TASK, max_episode_steps=20)  # the run's --max-episode-steps
+        traces = evaluate.play(module, checkpoint, env, evaluate.Args((), episodes=2))
+        assert step == 60 and np.mean([t["return"] for t in traces]) == pytest.approx(logged, rel=1e-6, abs=1e-6)

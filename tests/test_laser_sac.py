@@ -1,6 +1,6 @@
 """Tests of laser_sac.py: the latent action model, the warm-up, tiny runs on every task, checkpoints, errors.
 
-    pytest tests/test_laser_sac.py            # the default suite (about 35 s on 2 cores)
+pytest tests/test_laser_sac.py            # the default suite (about 35 s on 2 cores)
 """
 
 import math
@@ -13,15 +13,26 @@ import torch
 import torch.nn.functional as F
 
 import envs
-import laser_sac
 import helpers
+import laser_sac
 from helpers import only_after, scalars, write
 
 KEYS = {
-    "charts/episodic_return", "charts/episodic_length", "charts/SPS",
-    "losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
-    "losses/actor_loss", "losses/alpha", "losses/alpha_loss",
-    "losses/elbo", "losses/reconstruction", "losses/reconstruction_mse", "losses/kl",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "losses/qf1_values",
+    "losses/qf2_values",
+    "losses/qf1_loss",
+    "losses/qf2_loss",
+    "losses/qf_loss",
+    "losses/actor_loss",
+    "losses/alpha",
+    "losses/alpha_loss",
+    "losses/elbo",
+    "losses/reconstruction",
+    "losses/reconstruction_mse",
+    "losses/kl",
 }
 
 
@@ -48,7 +59,9 @@ def test_latent_model_learns_actions_generated_from_a_low_dimensional_variable(l
     z, obs = torch.rand(4096, 1, generator=rng) * 2 - 1, torch.rand(4096, obs_dim, generator=rng) * 2 - 1
     actions = low + (high - low) * (torch.tanh(torch.cat([z, obs], 1) @ W.T) + 1) / 2
     torch.manual_seed(1)
-    model = laser_sac.LatentActionModel(obs_dim, gym.spaces.Box(low, high, (act_dim,), np.float32), 1, hidden_dim=64, prior_hidden_dim=64)
+    model = laser_sac.LatentActionModel(
+        obs_dim, gym.spaces.Box(low, high, (act_dim,), np.float32), 1, hidden_dim=64, prior_hidden_dim=64
+    )
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
 
     def mse(without_latent=False):
@@ -132,8 +145,16 @@ def test_short_run_on_every_task_reaches_sac_and_logs_every_key(tmp_path, task):
 
 def test_gymnasium_env_with_the_dynamics_term(tmp_path):
     # Pendulum-v1: actions in [-2, 2], no success; the latent defaults to the action's size (1)
-    args = tiny_args(tmp_path, env="Pendulum-v1", max_episode_steps=50, total_timesteps=200, warmup_steps=100,
-                     dynamics_weight=1.0, eval_frequency=200, save_model=True)
+    args = tiny_args(
+        tmp_path,
+        env="Pendulum-v1",
+        max_episode_steps=50,
+        total_timesteps=200,
+        warmup_steps=100,
+        dynamics_weight=1.0,
+        eval_frequency=200,
+        save_model=True,
+    )
     run_dir = laser_sac.main(args)
     logs = scalars(run_dir, without=())
     assert KEYS | {"eval/episodic_return", "losses/dynamics"} <= set(logs) and "eval/success_rate" not in logs
@@ -207,7 +228,6 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
     assert not os.path.exists(os.path.join(resumed, "INCOMPLETE"))
 
 
-
 class UnboundedEnv(gym.Env):
     """A tiny env whose action box is unbounded: no uniform warm-up, no tanh decoder."""
 
@@ -226,13 +246,25 @@ class UnboundedEnv(gym.Env):
 gym.register("test/Unbounded-v0", entry_point=UnboundedEnv, max_episode_steps=20)
 
 
-@pytest.mark.parametrize("case", [
-    "unknown env", "unbounded actions", "warm-up never ends", "no latent", "negative dynamics weight", "other algorithm",
-    "no envs", "steps not a multiple of envs",
-])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "unknown env",
+        "unbounded actions",
+        "warm-up never ends",
+        "no latent",
+        "negative dynamics weight",
+        "other algorithm",
+        "no envs",
+        "steps not a multiple of envs",
+    ],
+)
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, case):
     overrides, message = {
-        "unknown env": ({"env": "no-such-task"}, r"unknown --env 'no-such-task'.*dual-arm-peg-in-hole.*any registered gymnasium id"),
+        "unknown env": (
+            {"env": "no-such-task"},
+            r"unknown --env 'no-such-task'.*dual-arm-peg-in-hole.*any registered gymnasium id",
+        ),
         "unbounded actions": ({"env": "test/Unbounded-v0"}, r"LASER needs a bounded action box"),
         "warm-up never ends": ({"warmup_steps": 120}, r"--warmup-steps must be in \[0, --total-timesteps=120\), got 120"),
         "no latent": ({"latent_dim": 0}, r"--latent-dim must be positive, got 0"),
@@ -247,6 +279,21 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
     with pytest.raises(ValueError, match=message):
         laser_sac.main(tiny_args(tmp_path, **overrides))
     assert not (tmp_path / "runs").exists()
+
+
+def test_get_action_with_kl_to_returns_the_same_sample_and_the_kl_in_place_of_log_pi():
+    torch.manual_seed(0)
+    obs_dim, space = 6, gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    policy, model = laser_sac.Actor(obs_dim, 4, 16), laser_sac.LatentActionModel(obs_dim, space, 4, 16, 16)
+    obs = torch.randn(8, obs_dim)
+    torch.manual_seed(3)
+    v, log_pi, mean = policy.get_action(obs)
+    torch.manual_seed(3)
+    v_kl, kl, mean_kl = policy.get_action(obs, kl_to=model.prior_kl)
+    torch.testing.assert_close(v_kl, v)
+    torch.testing.assert_close(mean_kl, mean)
+    torch.testing.assert_close(kl, model.prior_kl(obs, *policy(obs)))
+    assert not torch.allclose(kl, log_pi)
 
 
 def test_prior_kl_is_the_policys_kl_to_the_prior_and_pulls_a_saturated_policy_back():

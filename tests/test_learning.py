@@ -25,8 +25,17 @@ SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
 def toy_run(script, tmp_path, seed=1, **overrides):
     module = importlib.import_module(script)
     fields = module.Args.__dataclass_fields__
-    args = dict(env="cooperative-bar", seed=seed, total_timesteps=4000, batch_size=64, hidden_dim=64, buffer_size=10_000,
-                eval_frequency=4000, eval_episodes=20, runs_dir=str(tmp_path))
+    args = dict(
+        env="cooperative-bar",
+        seed=seed,
+        total_timesteps=4000,
+        batch_size=64,
+        hidden_dim=64,
+        buffer_size=10_000,
+        eval_frequency=4000,
+        eval_episodes=20,
+        runs_dir=str(tmp_path),
+    )
     args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 500
     if "model_hidden_dim" in fields:
         args["model_hidden_dim"] = 64

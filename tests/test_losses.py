@@ -20,7 +20,13 @@ import envs
 from helpers import scalars, toy_args
 
 SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
-SHAPE = {"sac_single": "single", "laser_sac": "single", "sac_sharedq": "joint", "clas_sac": "joint", "sac_fulldec": "per_agent"}
+SHAPE = {
+    "sac_single": "single",
+    "laser_sac": "single",
+    "sac_sharedq": "joint",
+    "clas_sac": "joint",
+    "sac_fulldec": "per_agent",
+}
 
 
 def t(values):
@@ -32,16 +38,31 @@ REWARDS, TERMINATIONS, GAMMA = t([[1.0], [2.0], [0.0]]), t([[0.0], [1.0], [0.0]]
 TARGET_CASES = {
     # next_q1, next_q2, next_log_pi, alpha -> target, by hand:
     # A: 1 + 0.9 (min(3, 4) - 0.1 * 0.5) = 3.655; B: 2 (no bootstrap); C: 0.9 (min(2, -1) - 0.1 * -1) = -0.81
-    "single": (t([[3.0], [5.0], [2.0]]), t([[4.0], [1.0], [-1.0]]), t([[0.5], [0.2], [-1.0]]), t([0.1]),
-               t([3.655, 2.0, -0.81])),
+    "single": (
+        t([[3.0], [5.0], [2.0]]),
+        t([[4.0], [1.0], [-1.0]]),
+        t([[0.5], [0.2], [-1.0]]),
+        t([0.1]),
+        t([3.655, 2.0, -0.81]),
+    ),
     # the bonus sums the policies' alpha_k log pi_k: A 0.1 * 0.5 + 0.2 * 1.0 = 0.25, C 0.1 * -1 + 0.2 * 0.5 = 0
     # A: 1 + 0.9 (3 - 0.25) = 3.475; B: 2; C: 0.9 (-1 - 0) = -0.9
-    "joint": (t([[3.0], [5.0], [2.0]]), t([[4.0], [1.0], [-1.0]]), t([[0.5, 1.0], [0.2, 0.3], [-1.0, 0.5]]), t([0.1, 0.2]),
-              t([3.475, 2.0, -0.9])),
+    "joint": (
+        t([[3.0], [5.0], [2.0]]),
+        t([[4.0], [1.0], [-1.0]]),
+        t([[0.5, 1.0], [0.2, 0.3], [-1.0, 0.5]]),
+        t([0.1, 0.2]),
+        t([3.475, 2.0, -0.9]),
+    ),
     # agent 0 as "single"; agent 1's own twins (0, 1), (0, 0), (10, 6) and its own alpha 0.2 and log pi:
     # A: 1 + 0.9 (0 - 0.2) = 0.82; B: 2; C: 0.9 (6 - 0.2 * 0.5) = 5.31. Nothing mixes the agents' columns.
-    "per_agent": (t([[3.0, 0.0], [5.0, 0.0], [2.0, 10.0]]), t([[4.0, 1.0], [1.0, 0.0], [-1.0, 6.0]]),
-                  t([[0.5, 1.0], [0.2, 0.3], [-1.0, 0.5]]), t([0.1, 0.2]), t([[3.655, 0.82], [2.0, 2.0], [-0.81, 5.31]])),
+    "per_agent": (
+        t([[3.0, 0.0], [5.0, 0.0], [2.0, 10.0]]),
+        t([[4.0, 1.0], [1.0, 0.0], [-1.0, 6.0]]),
+        t([[0.5, 1.0], [0.2, 0.3], [-1.0, 0.5]]),
+        t([0.1, 0.2]),
+        t([[3.655, 0.82], [2.0, 2.0], [-0.81, 5.31]]),
+    ),
 }
 
 
@@ -158,8 +179,18 @@ def test_the_buffer_stores_terminations_and_never_time_limits(tmp_path, monkeypa
     monkeypatch.setattr(envs.CooperativeBar, "reset", reset)
     monkeypatch.setattr(envs.CooperativeBar, "step", step)
     module = importlib.import_module(script)
-    run_dir = module.main(toy_args(module, tmp_path, start=40, total_timesteps=85, batch_size=16, max_episode_steps=10,
-                                   save_model=True, save_buffer=True))
+    run_dir = module.main(
+        toy_args(
+            module,
+            tmp_path,
+            start=40,
+            total_timesteps=85,
+            batch_size=16,
+            max_episode_steps=10,
+            save_model=True,
+            save_buffer=True,
+        )
+    )
     buffer = module.load_checkpoint(f"{run_dir}/checkpoints/step_85.pt")["buffer"]
     # episodes of 7 (terminated) and 10 (truncated) steps in turn: terminal rows 6, 23, 40, 57, 74
     expected = np.zeros(85)
@@ -168,9 +199,12 @@ def test_the_buffer_stores_terminations_and_never_time_limits(tmp_path, monkeypa
 
 
 @pytest.mark.parametrize("actor_trains_decoders", [True, False])
-@pytest.mark.parametrize("script, policy_class, decoders", [("laser_sac", "Actor", "decoder"), ("clas_sac", "Policy", "decoders")])
-def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(tmp_path, monkeypatch, script, policy_class,
-                                                                                 decoders, actor_trains_decoders):
+@pytest.mark.parametrize(
+    "script, policy_class, decoders", [("laser_sac", "Actor", "decoder"), ("clas_sac", "Policy", "decoders")]
+)
+def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(
+    tmp_path, monkeypatch, script, policy_class, decoders, actor_trains_decoders
+):
     module = importlib.import_module(script)
     made = {"optimizers": [], "policies": [], "models": []}
 
@@ -185,9 +219,22 @@ def test_the_actor_optimizer_holds_the_decoders_only_when_the_actor_trains_them(
     monkeypatch.setattr(module.optim, "Adam", Recorded("optimizers", torch.optim.Adam))
     monkeypatch.setattr(module, policy_class, Recorded("policies", getattr(module, policy_class)))
     monkeypatch.setattr(module, "LatentActionModel", Recorded("models", module.LatentActionModel))
-    module.main(module.Args(env="dual-arm-lift", seed=1, total_timesteps=120, warmup_steps=60, batch_size=16, hidden_dim=32,
-                            model_hidden_dim=32, buffer_size=10_000, max_episode_steps=30, eval_frequency=0,
-                            runs_dir=str(tmp_path), actor_trains_decoders=actor_trains_decoders))
+    module.main(
+        module.Args(
+            env="dual-arm-lift",
+            seed=1,
+            total_timesteps=120,
+            warmup_steps=60,
+            batch_size=16,
+            hidden_dim=32,
+            model_hidden_dim=32,
+            buffer_size=10_000,
+            max_episode_steps=30,
+            eval_frequency=0,
+            runs_dir=str(tmp_path),
+            actor_trains_decoders=actor_trains_decoders,
+        )
+    )
     (policy,), (model,) = made["policies"], made["models"]
     held = [{id(p) for group in o.param_groups for p in group["params"]} for o in made["optimizers"]]
     policy_ids, decoder_ids = {id(p) for p in policy.parameters()}, {id(p) for p in getattr(model, decoders).parameters()}
@@ -213,8 +260,9 @@ def test_the_critics_target_comes_from_the_target_networks(tmp_path, script):
 
 
 ACTORS = {  # each script's policy network on a 3-entry observation and a 2-entry action (or latent) in [-1, 1]
-    "sac_single": lambda m: m.Actor(types.SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (3,)),
-                                                          action_space=gym.spaces.Box(-1, 1, (2,))), 16),
+    "sac_single": lambda m: m.Actor(
+        types.SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (3,)), action_space=gym.spaces.Box(-1, 1, (2,))), 16
+    ),
     "sac_sharedq": lambda m: m.Actor(3, gym.spaces.Box(-1, 1, (2,)), 16),
     "sac_fulldec": lambda m: m.Actor(3, gym.spaces.Box(-1, 1, (2,)), 16),
     "laser_sac": lambda m: m.Actor(3, 2, 16),
@@ -231,8 +279,9 @@ def test_the_policys_log_probability_is_the_tanh_gaussians_density_jacobian_incl
     with torch.no_grad():
         y, log_prob, _ = actor.get_action(obs)
         mean, log_std = actor(obs)
-    squashed = torch.distributions.TransformedDistribution(torch.distributions.Normal(mean, log_std.exp()),
-                                                           [torch.distributions.TanhTransform()])  # torch's own Jacobian
+    squashed = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()), [torch.distributions.TanhTransform()]
+    )  # torch's own Jacobian
     expected = squashed.log_prob(y.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1, keepdim=True)
     assert log_prob.shape == (64, 1)
     torch.testing.assert_close(log_prob, expected, rtol=1e-3, atol=1e-3)  # up to the scripts' 1e-6 guard in log(1 - y^2)

@@ -1,6 +1,6 @@
-"""Tests of plot.py on synthetic TensorBoard logs with known values (a few seconds).
+"""Tests of plot.py on synthetic TensorBoard logs with known values.
 
-    pytest tests/test_plot.py
+pytest tests/test_plot.py
 """
 
 import csv
@@ -19,8 +19,10 @@ SHAPE = (0, 2, 1)  # the curve rises, then falls: the best step (10k) is not the
 SEEDS = (1, 2, 3)
 # value = OFFSET[task, algo] + 5 * SHAPE[step] + SLOPE[algo] * seed
 OFFSET = {
-    ("dual-arm-lift", "clas_sac"): 10.0, ("dual-arm-lift", "sac_single"): 20.0,
-    ("four-arm-lift", "clas_sac"): 30.0, ("four-arm-lift", "sac_single"): 40.0,
+    ("dual-arm-lift", "clas_sac"): 10.0,
+    ("dual-arm-lift", "sac_single"): 20.0,
+    ("four-arm-lift", "clas_sac"): 30.0,
+    ("four-arm-lift", "sac_single"): 40.0,
 }
 SLOPE = {"clas_sac": 3.0, "sac_single": 6.0}
 
@@ -54,11 +56,15 @@ def grid_dir(tmp_path_factory):
     for task, algo in OFFSET:
         for seed in SEEDS:
             evals = [(step, known_value(task, algo, i, seed)) for i, step in enumerate(STEPS)]
-            write_run(runs_dir, f"{task}__{algo}__{seed}__1700000000", {
-                "eval/episodic_return": evals,
-                "charts/episodic_return": [(step + 7 * seed, value) for step, value in evals],
-                "losses/qf1_loss": [(100, 1.0)],
-            })
+            write_run(
+                runs_dir,
+                f"{task}__{algo}__{seed}__1700000000",
+                {
+                    "eval/episodic_return": evals,
+                    "charts/episodic_return": [(step + 7 * seed, value) for step, value in evals],
+                    "losses/qf1_loss": [(100, 1.0)],
+                },
+            )
     return runs_dir
 
 
@@ -102,7 +108,11 @@ def test_main_writes_png_pdf_and_summary_files_atomically(grid_dir, tmp_path, ca
     assert os.path.getsize(f"{out}.png") > 1000 and os.path.getsize(f"{out}.pdf") > 1000
     # nothing but the four outputs: no temporary file left behind
     assert sorted(os.listdir(tmp_path / "figures")) == [
-        "rewards.pdf", "rewards.png", "rewards_summary.csv", "rewards_summary.md"]
+        "rewards.pdf",
+        "rewards.png",
+        "rewards_summary.csv",
+        "rewards_summary.md",
+    ]
     with open(f"{out}_summary.csv") as f:
         table = list(csv.DictReader(f))
     assert [(r["task"], r["algorithm"], int(r["seeds"])) for r in table] == [(t, a, 3) for t, a in sorted(OFFSET)]
@@ -212,8 +222,12 @@ def test_smoothed_irregular_train_returns_end_to_end(grid_dir, tmp_path):
 
 
 def test_export_csv_writes_each_runs_curve_and_the_csvs_redraw_the_same_summary(grid_dir, tmp_path):
-    write_run(grid_dir, "dual-arm-lift__sac_single__9__1700000000",  # a run with success rates, one missing
-              {"eval/episodic_return": [(0, 1.5), (10, 2.5)], "eval/success_rate": [(10, 0.2)]}, incomplete=True)
+    write_run(
+        grid_dir,
+        "dual-arm-lift__sac_single__9__1700000000",  # a run with success rates, one missing
+        {"eval/episodic_return": [(0, 1.5), (10, 2.5)], "eval/success_rate": [(10, 0.2)]},
+        incomplete=True,
+    )
     template = str(tmp_path / "results" / "{task}" / "{algo}_seed{seed}.csv")
     paths = plot.main(plot.Args(grid_dir, export_csv=template, include_incomplete=True))
     assert len(paths) == 4 * 3 + 1
@@ -222,7 +236,8 @@ def test_export_csv_writes_each_runs_curve_and_the_csvs_redraw_the_same_summary(
     assert [float(r["episodic_return"]) for r in rows] == [known_value("four-arm-lift", "sac_single", i, 2) for i in range(3)]
     assert {r["success_rate"] for r in rows} == {""}  # not logged
     assert read(tmp_path / "results" / "dual-arm-lift" / "sac_single_seed9.csv") == (
-        "step,episodic_return,success_rate\n0,1.5,\n10,2.5,0.2\n")
+        "step,episodic_return,success_rate\n0,1.5,\n10,2.5,0.2\n"
+    )
     os.remove(tmp_path / "results" / "dual-arm-lift" / "sac_single_seed9.csv")
     from_csv = plot.main(plot.Args(str(tmp_path / "results"), out=str(tmp_path / "from_csv")))
     from_events = plot.main(plot.Args(grid_dir, out=str(tmp_path / "from_events")))
@@ -234,8 +249,14 @@ def test_reference_overlay_and_per_seed_lines(grid_dir, tmp_path):
     reference.write_text("env_steps,seed,eval_return_mean_5ep\n0,a,10\n10000,a,20\n0,b,30\n10000,b,60\n20000,b,70\n")
     runs, _ = plot.load_runs(grid_dir, "eval/episodic_return")
     curves, _ = plot.aggregate([r for r in runs if r.task == "dual-arm-lift"])
-    fig = plot.plot(curves, "eval/episodic_return", str(tmp_path / "fig"), reference=plot.load_reference(
-        reference, ("env_steps", "seed", "eval_return_mean_5ep")), reference_label="ref", per_seed=True)
+    fig = plot.plot(
+        curves,
+        "eval/episodic_return",
+        str(tmp_path / "fig"),
+        reference=plot.load_reference(reference, ("env_steps", "seed", "eval_return_mean_5ep")),
+        reference_label="ref",
+        per_seed=True,
+    )
     try:
         ax = fig.axes[0]
         labels = [t.get_text() for t in ax.get_legend().get_texts()]
@@ -273,11 +294,41 @@ def test_hlines_are_drawn_in_every_panel_at_their_values_and_bad_ones_are_refuse
 
 def test_at_steps_table_is_each_seeds_window_mean_and_the_mean_over_seeds(tmp_path):
     for seed, values in ((1, [1.0, 2.0, 3.0, 4.0]), (2, [5.0, 6.0, 7.0, 9.0])):
-        write_run(str(tmp_path), f"peg__sac_single__{seed}__1700000000",
-                  {"eval/episodic_return": list(zip((5, 10, 15, 20), values))})
+        write_run(
+            str(tmp_path), f"peg__sac_single__{seed}__1700000000", {"eval/episodic_return": list(zip((5, 10, 15, 20), values))}
+        )
     plot.main(plot.Args(str(tmp_path), at_steps=(10, 20), window=10))
     table = read(tmp_path / "rewards_at_steps.md")
     # window (T - 10, T]: at 10 the values at 5 and 10; at 20 those at 15 and 20
     assert "| peg / sac_single | 1 | 1.5 | 3.5 |" in table
     assert "| peg / sac_single | 2 | 5.5 | 8.0 |" in table
     assert "| peg / sac_single | mean of 2 | 3.5 (1.5-5.5) | 5.8 (3.5-8.0) |" in table
+
+
+def test_read_scalars_gives_each_tags_events_with_wall_times_and_series_sorts_them_by_step(tmp_path):
+    path = write_run(str(tmp_path), "run", {"a": [(0, 1.0), (10, 2.0)], "b": [(5, 3.0)]})
+    scalars = plot.read_scalars(path)
+    assert {tag: [(e.step, e.value) for e in events] for tag, events in scalars.items()} == {
+        "a": [(0, 1.0), (10, 2.0)],
+        "b": [(5, 3.0)],
+    }
+    assert all(e.wall_time > 1e9 for e in scalars["a"])  # seconds since the epoch, as speed.py times runs by them
+    event = type(scalars["a"][0])
+    steps, values = plot.series([event(0.0, 10, 1.0), event(0.0, 5, 2.0), event(0.0, 10, 3.0)])
+    np.testing.assert_array_equal(steps, [5, 10])
+    np.testing.assert_array_equal(values, [2.0, 3.0])  # a step logged twice: the last value
+
+
+def test_atomic_write_keeps_the_old_file_and_leaves_no_temporary_one_when_the_writer_fails(tmp_path):
+    path = str(tmp_path / "table.md")
+    plot.atomic_write(path, "old\n")
+
+    def failing(f):
+        f.write(b"half a table")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        plot.atomic_write(path, failing)
+    assert read(path) == "old\n" and os.listdir(tmp_path) == ["table.md"]
+    plot.atomic_write(path, b"new\n")
+    assert read(path) == "new\n" and oct(os.stat(path).st_mode & 0o777) == "0o644"

@@ -1,6 +1,6 @@
 """Tests of sac_fulldec.py: the agents' independence, what each agent's networks see (the shared contract: test_contract.py).
 
-    pytest tests/test_sac_fulldec.py tests/test_contract.py
+pytest tests/test_sac_fulldec.py tests/test_contract.py
 """
 
 import copy
@@ -34,8 +34,15 @@ class Learners:
         pick = (lambda losses: losses.sum()) if agent is None else (lambda losses: losses[agent])
         with torch.no_grad():
             next_actions, next_log_pi, _ = self.policy.get_action(next_obs)
-            next_q = sac_fulldec.soft_bellman_target(rewards, torch.zeros_like(rewards), self.qf1_target(next_obs, next_actions),
-                                                     self.qf2_target(next_obs, next_actions), next_log_pi, alpha, 0.99)
+            next_q = sac_fulldec.soft_bellman_target(
+                rewards,
+                torch.zeros_like(rewards),
+                self.qf1_target(next_obs, next_actions),
+                self.qf2_target(next_obs, next_actions),
+                next_log_pi,
+                alpha,
+                0.99,
+            )
         qf1_loss, qf2_loss = sac_fulldec.critic_losses(self.qf1(obs, actions), self.qf2(obs, actions), next_q)
         self.q_optimizer.zero_grad()
         pick(qf1_loss + qf2_loss).backward()
@@ -50,8 +57,12 @@ class Learners:
 def batch(env, n=32, seed=0):
     g = torch.Generator().manual_seed(seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    return (torch.randn(n, obs_dim, generator=g), torch.rand(n, act_dim, generator=g) * 2 - 1,
-            torch.randn(n, obs_dim, generator=g), torch.randn(n, 1, generator=g))
+    return (
+        torch.randn(n, obs_dim, generator=g),
+        torch.rand(n, act_dim, generator=g) * 2 - 1,
+        torch.randn(n, obs_dim, generator=g),
+        torch.randn(n, 1, generator=g),
+    )
 
 
 def parameters(modules):
@@ -129,17 +140,26 @@ def test_agent_networks_see_only_their_own_observation_and_action(layout_of, req
             sample, log_prob, mean, q1, q2 = outputs(o, u)
             for i, agent in enumerate(layout.agents):
                 unchanged = [
-                    torch.equal(q1[:, i], reference[3][:, i]), torch.equal(q2[:, i], reference[4][:, i]),
-                ] + ([torch.equal(sample[:, agent.act], reference[0][:, agent.act]),
-                      torch.equal(log_prob[:, i], reference[1][:, i]),
-                      torch.equal(mean[:, agent.act], reference[2][:, agent.act])] if part == "obs" else [])
+                    torch.equal(q1[:, i], reference[3][:, i]),
+                    torch.equal(q2[:, i], reference[4][:, i]),
+                ] + (
+                    [
+                        torch.equal(sample[:, agent.act], reference[0][:, agent.act]),
+                        torch.equal(log_prob[:, i], reference[1][:, i]),
+                        torch.equal(mean[:, agent.act], reference[2][:, agent.act]),
+                    ]
+                    if part == "obs"
+                    else []
+                )
                 # agent i's actor and critics change with its own o_i / u_i and with nobody else's
                 assert all(unchanged) if i != j else not any(unchanged), (part, i, j, unchanged)
     o = obs.clone()
     o[:, layout.shared_obs] += 1.0  # o_c: every agent sees it
     sample, log_prob, _, q1, _ = outputs(o, actions)
     for i, agent in enumerate(layout.agents):
-        assert not torch.equal(sample[:, agent.act], reference[0][:, agent.act]) and not torch.equal(q1[:, i], reference[3][:, i])
+        assert not torch.equal(sample[:, agent.act], reference[0][:, agent.act]) and not torch.equal(
+            q1[:, i], reference[3][:, i]
+        )
 
 
 def test_modules_follow_the_layout_and_the_mean_action_draws_no_noise():
@@ -154,4 +174,3 @@ def test_modules_follow_the_layout_and_the_mean_action_draws_no_noise():
     state = torch.get_rng_state()
     assert torch.equal(learners.policy.get_mean_action(obs), mean)
     assert torch.equal(torch.get_rng_state(), state)  # evaluation leaves training's random stream alone
-

@@ -1,6 +1,6 @@
 """Tests of sac_sharedq.py: what the critic and the actors see (the contract it shares with FULL_DEC: test_contract.py).
 
-    pytest tests/test_sac_sharedq.py tests/test_contract.py
+pytest tests/test_sac_sharedq.py tests/test_contract.py
 """
 
 import types
@@ -36,7 +36,11 @@ def test_central_critic_sees_every_observation_part_and_every_action(layout_of, 
     obs, actions = batch(env)
     with torch.no_grad():
         reference = qf(obs, actions)
-        parts = [("obs", agent.obs) for agent in layout.agents] + [("obs", layout.shared_obs)] + [("act", a.act) for a in layout.agents]
+        parts = (
+            [("obs", agent.obs) for agent in layout.agents]
+            + [("obs", layout.shared_obs)]
+            + [("act", a.act) for a in layout.agents]
+        )
         for part, where in parts:
             o, u = obs.clone(), actions.clone()
             if part == "obs":
@@ -65,8 +69,11 @@ def test_each_actor_sees_only_its_own_observation_and_the_shared_one(layout_of, 
         o[:, other.obs] += torch.randn_like(o[:, other.obs])
         sample, log_prob, mean = outputs(o)
         for i, agent in enumerate(layout.agents):
-            unchanged = [torch.equal(sample[:, agent.act], reference[0][:, agent.act]), torch.equal(log_prob[:, i], reference[1][:, i]),
-                         torch.equal(mean[:, agent.act], reference[2][:, agent.act])]
+            unchanged = [
+                torch.equal(sample[:, agent.act], reference[0][:, agent.act]),
+                torch.equal(log_prob[:, i], reference[1][:, i]),
+                torch.equal(mean[:, agent.act], reference[2][:, agent.act]),
+            ]
             # pi_i changes with o_i and o_c (j == N) and with no other agent's o_j
             assert all(unchanged) if j not in (i, len(layout.agents)) else not any(unchanged), (i, j, unchanged)
 
@@ -101,4 +108,3 @@ def test_one_actor_loss_trains_every_agents_actor_through_its_own_action_only():
     actor_loss = ((torch.tensor([0.1, 0.2, 0.3]) * log_pi).sum(1, keepdim=True) - torch.min(qf1(obs, pi), qf2(obs, pi))).mean()
     actor_loss.backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())  # every actor learns from it
-

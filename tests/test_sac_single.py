@@ -1,7 +1,7 @@
 """Tests of sac_single.py: tiny CPU runs called in-process through `sac_single.main`.
 
-    pytest tests/test_sac_single.py            # the default suite (about a minute on 2 cores)
-    pytest tests/test_sac_single.py -m slow    # the learning check on Pendulum-v1 (about 3 minutes)
+pytest tests/test_sac_single.py            # the default suite (about a minute on 2 cores)
+pytest tests/test_sac_single.py -m slow    # the learning check on Pendulum-v1 (about 3 minutes)
 """
 
 import math
@@ -17,17 +17,33 @@ import sac_single
 from helpers import assert_each_env_rows_chain, only_after, scalars, write
 
 TRAIN_KEYS = {
-    "charts/episodic_return", "charts/episodic_length", "charts/SPS",
-    "losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
-    "losses/actor_loss", "losses/alpha", "losses/alpha_loss",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "losses/qf1_values",
+    "losses/qf2_values",
+    "losses/qf1_loss",
+    "losses/qf2_loss",
+    "losses/qf_loss",
+    "losses/actor_loss",
+    "losses/alpha",
+    "losses/alpha_loss",
 }
 
 
 def tiny_args(tmp_path, **overrides):
     """A Pendulum-v1 run of a few hundred steps with small networks (episodes are 200 steps)."""
     fields = dict(
-        env="Pendulum-v1", seed=1, total_timesteps=500, learning_starts=100, batch_size=32, hidden_dim=32,
-        buffer_size=10_000, eval_frequency=0, eval_episodes=1, runs_dir=str(tmp_path / "runs"),
+        env="Pendulum-v1",
+        seed=1,
+        total_timesteps=500,
+        learning_starts=100,
+        batch_size=32,
+        hidden_dim=32,
+        buffer_size=10_000,
+        eval_frequency=0,
+        eval_episodes=1,
+        runs_dir=str(tmp_path / "runs"),
     )
     fields.update(overrides)
     return sac_single.Args(**fields)
@@ -60,8 +76,14 @@ def test_pendulum_run_reaches_updates_and_logs_every_key(tmp_path):
 def test_project_task_run_logs_every_key(tmp_path, task):
     # 25-step episodes and one evaluation episode: a robosuite step costs ~25 ms here
     args = tiny_args(
-        tmp_path, env=task, total_timesteps=100, learning_starts=50, batch_size=16, max_episode_steps=25,
-        eval_frequency=100, eval_episodes=1,
+        tmp_path,
+        env=task,
+        total_timesteps=100,
+        learning_starts=50,
+        batch_size=16,
+        max_episode_steps=25,
+        eval_frequency=100,
+        eval_episodes=1,
     )
     logs = scalars(sac_single.main(args), without=())
     assert TRAIN_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
@@ -73,8 +95,14 @@ def test_project_task_run_logs_every_key(tmp_path, task):
 @pytest.mark.parametrize("task", envs.TASK_IDS)
 def test_project_task_resume_matches_uninterrupted_run(tmp_path, task):
     common = dict(
-        env=task, total_timesteps=100, learning_starts=30, batch_size=16, max_episode_steps=25,
-        save_model=True, save_buffer=True, save_interval=50,
+        env=task,
+        total_timesteps=100,
+        learning_starts=30,
+        batch_size=16,
+        max_episode_steps=25,
+        save_model=True,
+        save_buffer=True,
+        save_interval=50,
     )
     full = sac_single.main(tiny_args(tmp_path / "full", **common))
     resumed = sac_single.main(
@@ -180,9 +208,17 @@ def test_time_limit_is_not_stored_as_termination(tmp_path):
 
 
 def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path):
-    run_dir = sac_single.main(tiny_args(
-        tmp_path, total_timesteps=600, learning_starts=101, num_envs=2, eval_frequency=300, save_model=True, save_buffer=True,
-    ))
+    run_dir = sac_single.main(
+        tiny_args(
+            tmp_path,
+            total_timesteps=600,
+            learning_starts=101,
+            num_envs=2,
+            eval_frequency=300,
+            save_model=True,
+            save_buffer=True,
+        )
+    )
     logs = scalars(run_dir, without=())
     assert TRAIN_KEYS | {"eval/episodic_return"} <= set(logs)
     # 300 iterations of one step in each environment: both end their first 200-step episode at step 400
@@ -216,8 +252,17 @@ def test_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path):
 
 
 def test_project_task_runs_with_two_envs(tmp_path):
-    args = tiny_args(tmp_path, env="dual-arm-lift", num_envs=2, total_timesteps=100, learning_starts=50, batch_size=16,
-                     max_episode_steps=25, eval_frequency=100, eval_episodes=1)
+    args = tiny_args(
+        tmp_path,
+        env="dual-arm-lift",
+        num_envs=2,
+        total_timesteps=100,
+        learning_starts=50,
+        batch_size=16,
+        max_episode_steps=25,
+        eval_frequency=100,
+        eval_episodes=1,
+    )
     logs = scalars(sac_single.main(args), without=())
     assert TRAIN_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
     assert [s for s, _ in logs["charts/episodic_return"]] == [50, 50, 100, 100]
@@ -246,35 +291,65 @@ gym.register("test/NoRender-v0", entry_point=NoRenderEnv, max_episode_steps=20)
 
 
 def test_capture_video_without_rendering_warns_and_trains(tmp_path):
-    args = tiny_args(tmp_path, env="test/NoRender-v0", total_timesteps=200, learning_starts=50, eval_frequency=100, capture_video=True)
+    args = tiny_args(
+        tmp_path, env="test/NoRender-v0", total_timesteps=200, learning_starts=50, eval_frequency=100, capture_video=True
+    )
     with pytest.warns(UserWarning, match="--capture-video: cannot record videos of test/NoRender-v0"):
         run_dir = sac_single.main(args)
     assert [s for s, _ in scalars(run_dir)["eval/episodic_return"]] == [100, 200]
     assert not os.path.exists(os.path.join(run_dir, "videos"))
 
 
-@pytest.mark.parametrize("case", [
-    "unknown env", "no steps", "learning never starts", "no batch", "other algorithm", "other task",
-    "corrupt file", "truncated checkpoint", "not a checkpoint", "missing file", "no envs", "steps not a multiple of envs",
-])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "unknown env",
+        "no steps",
+        "learning never starts",
+        "no batch",
+        "other algorithm",
+        "other task",
+        "corrupt file",
+        "truncated checkpoint",
+        "not a checkpoint",
+        "missing file",
+        "no envs",
+        "steps not a multiple of envs",
+    ],
+)
 def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, pendulum_checkpoint, case):
     _, good = pendulum_checkpoint
     with open(good, "rb") as f:
         half = f.read()
     half = half[: len(half) // 2]
     overrides, message = {
-        "unknown env": ({"env": "no-such-task"}, r"unknown --env 'no-such-task'.*dual-arm-peg-in-hole.*any registered gymnasium id"),
+        "unknown env": (
+            {"env": "no-such-task"},
+            r"unknown --env 'no-such-task'.*dual-arm-peg-in-hole.*any registered gymnasium id",
+        ),
         "no steps": ({"total_timesteps": 0}, r"--total-timesteps must be positive, got 0"),
-        "learning never starts": ({"learning_starts": 500}, r"--learning-starts must be in \[0, --total-timesteps=500\), got 500"),
+        "learning never starts": (
+            {"learning_starts": 500},
+            r"--learning-starts must be in \[0, --total-timesteps=500\), got 500",
+        ),
         "no batch": ({"batch_size": 0}, r"--batch-size must be positive, got 0"),
         "other algorithm": (
             {"resume": write(tmp_path / "clas.pt", {"algorithm": "clas_sac", "format": 1, "env_id": "Pendulum-v1"})},
             r"written by 'clas_sac', expected 'sac_single'",
         ),
-        "other task": ({"env": "MountainCarContinuous-v0", "resume": good}, r"for env 'Pendulum-v1', expected 'MountainCarContinuous-v0'"),
-        "corrupt file": ({"resume": write(tmp_path / "corrupt.pt", b"\x00 not a zip archive " * 50)}, r"cannot read checkpoint"),
+        "other task": (
+            {"env": "MountainCarContinuous-v0", "resume": good},
+            r"for env 'Pendulum-v1', expected 'MountainCarContinuous-v0'",
+        ),
+        "corrupt file": (
+            {"resume": write(tmp_path / "corrupt.pt", b"\x00 not a zip archive " * 50)},
+            r"cannot read checkpoint",
+        ),
         "truncated checkpoint": ({"resume": write(tmp_path / "half.pt", half)}, r"cannot read checkpoint"),
-        "not a checkpoint": ({"resume": write(tmp_path / "weights.pt", {"weight": torch.zeros(3)})}, r"is not a checkpoint of this project"),
+        "not a checkpoint": (
+            {"resume": write(tmp_path / "weights.pt", {"weight": torch.zeros(3)})},
+            r"is not a checkpoint of this project",
+        ),
         "missing file": ({"resume": str(tmp_path / "nowhere.pt")}, r"cannot read checkpoint .*nowhere\.pt"),
         "no envs": ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
         "steps not a multiple of envs": ({"num_envs": 3}, r"--total-timesteps=500 must be a multiple of --num-envs=3"),
@@ -294,6 +369,7 @@ def test_resume_with_changed_hyperparameters_is_refused(tmp_path, pendulum_check
 def test_track_without_wandb_says_how_to_install_it(tmp_path):
     try:
         import wandb  # noqa: F401
+
         pytest.skip("wandb is installed")
     except ImportError:
         pass
@@ -305,9 +381,14 @@ def test_track_without_wandb_says_how_to_install_it(tmp_path):
 @pytest.mark.slow
 def test_pendulum_learns(tmp_path):
     # rl-baselines3-zoo's SAC reaches about -160 at this budget; default networks (256x256) and batch size
-    run_dir = sac_single.main(sac_single.Args(
-        env="Pendulum-v1", total_timesteps=20_000, eval_frequency=10_000, runs_dir=str(tmp_path / "runs"),
-    ))
+    run_dir = sac_single.main(
+        sac_single.Args(
+            env="Pendulum-v1",
+            total_timesteps=20_000,
+            eval_frequency=10_000,
+            runs_dir=str(tmp_path / "runs"),
+        )
+    )
     final_step, final_return = scalars(run_dir)["eval/episodic_return"][-1]
     assert final_step == 20_000
     assert final_return > -250
@@ -315,8 +396,17 @@ def test_pendulum_learns(tmp_path):
 
 def test_capture_video_records_one_video_per_evaluation(tmp_path):
     # a project task: robosuite renders offscreen through EGL (Pendulum-v1 would need pygame, not installed)
-    args = tiny_args(tmp_path, env="dual-arm-lift", total_timesteps=40, learning_starts=20, batch_size=16,
-                     max_episode_steps=20, eval_frequency=20, eval_episodes=1, capture_video=True)
+    args = tiny_args(
+        tmp_path,
+        env="dual-arm-lift",
+        total_timesteps=40,
+        learning_starts=20,
+        batch_size=16,
+        max_episode_steps=20,
+        eval_frequency=20,
+        eval_episodes=1,
+        capture_video=True,
+    )
     run_dir = sac_single.main(args)
     videos = os.path.join(run_dir, "videos")
     assert sorted(os.listdir(videos)) == ["eval-step-20.mp4", "eval-step-40.mp4"]

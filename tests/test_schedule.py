@@ -33,8 +33,17 @@ def tiny_args(script, tmp_path, **overrides):
     An odd start, a policy delay of 2 and target updates every 3 updates, so update numbers matter."""
     module = importlib.import_module(script)
     fields = dict(
-        env="dual-arm-lift", seed=1, total_timesteps=120, batch_size=16, hidden_dim=32, buffer_size=10_000,
-        max_episode_steps=30, eval_frequency=60, eval_episodes=1, policy_frequency=2, target_network_frequency=3,
+        env="dual-arm-lift",
+        seed=1,
+        total_timesteps=120,
+        batch_size=16,
+        hidden_dim=32,
+        buffer_size=10_000,
+        max_episode_steps=30,
+        eval_frequency=60,
+        eval_episodes=1,
+        policy_frequency=2,
+        target_network_frequency=3,
         runs_dir=str(tmp_path / "runs"),
     )
     fields.update(dict(warmup_steps=61, model_hidden_dim=32) if script in LATENT else dict(learning_starts=61))
@@ -49,15 +58,23 @@ def final_checkpoint(run_dir):
 
 def weight_summary(checkpoint):
     """{module.tensor: [sum, sum of squares]} in float64, for the modules the script has."""
-    return {f"{name}.{key}": [tensor.double().sum().item(), tensor.double().pow(2).sum().item()]
-            for name in MODULES if name in checkpoint for key, tensor in checkpoint[name].items()}
+    return {
+        f"{name}.{key}": [tensor.double().sum().item(), tensor.double().pow(2).sum().item()]
+        for name in MODULES
+        if name in checkpoint
+        for key, tensor in checkpoint[name].items()
+    }
 
 
 def record_run(script, tmp_path):
     module = importlib.import_module(script)
     # the recording predates --latent-regularizer and --actor-trains-decoders (LASER, CLAS): its runs had the
     # paper's entropy bonus and decoders trained by the actor loss too
-    paper = {"latent_regularizer": "entropy", "actor_trains_decoders": True} if "latent_regularizer" in module.Args.__dataclass_fields__ else {}
+    paper = (
+        {"latent_regularizer": "entropy", "actor_trains_decoders": True}
+        if "latent_regularizer" in module.Args.__dataclass_fields__
+        else {}
+    )
     module, args = tiny_args(script, tmp_path, save_model=True, **paper)
     torch.set_num_threads(1)
     run_dir = module.main(args)
@@ -127,8 +144,16 @@ EXPECTED = {
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_updates_are_counted_exactly(tmp_path, monkeypatch, script, schedule):
     train_frequency, gradient_steps, num_envs = schedule
-    module, args = tiny_args(script, tmp_path, train_frequency=train_frequency, gradient_steps=gradient_steps,
-                             num_envs=num_envs, eval_frequency=0, save_model=True, save_buffer=True)
+    module, args = tiny_args(
+        script,
+        tmp_path,
+        train_frequency=train_frequency,
+        gradient_steps=gradient_steps,
+        num_envs=num_envs,
+        eval_frequency=0,
+        save_model=True,
+        save_buffer=True,
+    )
     targets = CountTargetUpdates(monkeypatch)
     checkpoint = final_checkpoint(module.main(args))
     expected = EXPECTED[schedule]

@@ -1,18 +1,15 @@
-"""Tests of the lean SAC update (issue #7): each restructuring against the plain, CleanRL-style update.
+"""Tests of the lean SAC update (issue #7) and of speed.py: each restructuring against the plain, CleanRL-style update.
 
-    pytest tests/test_speed.py            # about 30 s on 2 cores
+    pytest tests/test_speed.py
 
-Exact restructurings are held to exact or float-tolerance equality with the plain computation:
-frozen critics, the unchecked Normal, fused Adam, the batched critics bench.py measures. The
-temperature loss on the actor step's log-probs is not exact by design (CleanRL redraws them
-from the updated actor), so what is pinned is what it is: the formula on the pre-step actor's
-detached log-probs. `test_every_script_runs_the_lean_update` checks that all five scripts run
-that update, reading nothing back from the device in it.
+Exact restructurings (frozen critics, the unchecked Normal, fused Adam, the batched critics speed.py measures) are held
+to exact or float-tolerance equality with the plain computation; the temperature loss on the actor step's log-probs is
+not exact by design, so the formula on the pre-step actor's detached log-probs is pinned.
 """
 
 import copy
-import tempfile
 import importlib
+import tempfile
 import types
 
 import gymnasium as gym
@@ -21,22 +18,23 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-import bench
 import clas_sac
 import envs
 import sac_single
-
-ALGORITHMS = ("sac_single", "laser_sac", "clas_sac", "sac_fulldec", "sac_sharedq")
+import speed
+from benchmark import available_algorithms
 
 
 def stub_env(obs_dim=49, act_dim=14):
     """dual-arm-lift's sizes, without the simulator."""
-    return types.SimpleNamespace(observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
-                                 action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32))
+    return types.SimpleNamespace(
+        observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+    )
 
 
 def learner(fused=True, hidden_dim=64):
-    return bench.make_learner(stub_env(), seed=0, fused=fused, hidden_dim=hidden_dim, buffer_size=1000)
+    return speed.make_learner(stub_env(), seed=0, fused=fused, hidden_dim=hidden_dim, buffer_size=1000)
 
 
 def flags(settings):
@@ -44,7 +42,8 @@ def flags(settings):
 
 
 def parameters(L):
-    return [p.detach().clone() for m in (L.actor, L.qf1, L.qf2, L.qf1_target, L.qf2_target) for p in m.parameters()] + [L.log_alpha.detach().clone()]
+    modules = (L.actor, L.qf1, L.qf2, L.qf1_target, L.qf2_target)
+    return [p.detach().clone() for m in modules for p in m.parameters()] + [L.log_alpha.detach().clone()]
 
 
 class ScalarReads(TorchDispatchMode):
@@ -65,9 +64,9 @@ def test_frozen_critics_change_nothing_but_the_critic_gradients_nobody_used():
     plain, frozen = learner(fused=False), learner(fused=False)
     for step in range(3):  # the last one, step 2, updates the actor
         torch.manual_seed(step)
-        a = bench.sac_update(plain, step, **flags(bench.PLAIN))
+        a = speed.sac_update(plain, step, **flags(speed.PLAIN))
         torch.manual_seed(step)
-        b = bench.sac_update(frozen, step, **{**flags(bench.PLAIN), "freeze_critics": True})
+        b = speed.sac_update(frozen, step, **{**flags(speed.PLAIN), "freeze_critics": True})
         assert all(torch.equal(a[k], b[k]) for k in a), step
     assert all(torch.equal(x, y) for x, y in zip(parameters(plain), parameters(frozen)))
     # ... while the plain actor step added critic weight gradients, then thrown away by the next zero_grad
@@ -88,7 +87,7 @@ def test_frozen_critics_compute_no_critic_weight_gradient_in_the_actor_step():
 def test_the_temperature_loss_is_the_formula_on_the_pre_step_actors_detached_log_probs():
     L = learner()
     before, rng = copy.deepcopy(L), torch.get_rng_state()
-    out = bench.sac_update(L, 0, policy_frequency=1)  # one actor step, then one temperature step
+    out = speed.sac_update(L, 0, policy_frequency=1)  # one actor step, then one temperature step
     # replay the update's draws on the pre-step copy: the batch, the target's next actions, the actor's
     torch.set_rng_state(rng)
     data = before.rb.sample(256)
@@ -105,7 +104,7 @@ def test_unchecked_normal_draws_and_scores_exactly_as_the_checked_one():
     actor = sac_single.Actor(stub_env(), 64)
     obs = torch.randn(32, 49)
     torch.manual_seed(3)
-    checked = bench.validated_get_action(actor, obs)
+    checked = speed.validated_get_action(actor, obs)
     torch.manual_seed(3)
     unchecked = actor.get_action(obs)
     assert all(torch.equal(a, b) for a, b in zip(checked, unchecked))
@@ -113,11 +112,11 @@ def test_unchecked_normal_draws_and_scores_exactly_as_the_checked_one():
 
 def test_the_lean_update_reads_nothing_back_from_the_device_the_plain_one_does():
     counts = {}
-    for name, settings in (("plain", bench.PLAIN), ("lean", bench.LEAN)):
+    for name, settings in (("plain", speed.PLAIN), ("lean", speed.LEAN)):
         L = learner(settings["fused"])
         with ScalarReads() as reads:
             for step in range(2):
-                bench.sac_update(L, step, **flags(settings))
+                speed.sac_update(L, step, **flags(settings))
         counts[name] = reads.count
     assert counts["lean"] == 0 and counts["plain"] > 0, counts  # the checked Normal's `if not valid.all()`
 
@@ -126,9 +125,9 @@ def test_fused_adam_matches_the_for_loop_adam_to_float_tolerance():
     loop, fused = learner(fused=False), learner(fused=True)
     for step in range(6):
         torch.manual_seed(step)
-        a = bench.sac_update(loop, step, **flags(bench.LEAN))
+        a = speed.sac_update(loop, step, **flags(speed.LEAN))
         torch.manual_seed(step)
-        b = bench.sac_update(fused, step, **flags(bench.LEAN))
+        b = speed.sac_update(fused, step, **flags(speed.LEAN))
         for k in a:
             torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
     for x, y in zip(parameters(loop), parameters(fused)):
@@ -138,14 +137,14 @@ def test_fused_adam_matches_the_for_loop_adam_to_float_tolerance():
 def test_lean_and_plain_update_give_the_same_losses_on_the_same_batch():
     plain, lean = learner(fused=False), learner(fused=True)
     torch.manual_seed(0)
-    a = bench.sac_update(plain, 0, policy_frequency=1, **flags(bench.PLAIN))
+    a = speed.sac_update(plain, 0, policy_frequency=1, **flags(speed.PLAIN))
     torch.manual_seed(0)
-    b = bench.sac_update(lean, 0, policy_frequency=1, **flags(bench.LEAN))
+    b = speed.sac_update(lean, 0, policy_frequency=1, **flags(speed.LEAN))
     assert torch.equal(a["qf_loss"], b["qf_loss"])  # the same batch, targets and critics
     torch.testing.assert_close(a["actor_loss"], b["actor_loss"], rtol=1e-5, atol=1e-6)  # after one (fused) Adam step
 
 
-@pytest.mark.parametrize("batched", [bench.VmapCritics, bench.StackedCritics])
+@pytest.mark.parametrize("batched", [speed.VmapCritics, speed.StackedCritics])
 def test_batched_critics_give_the_two_critics_q_values_and_gradients(batched):
     L = learner()
     qf1, qf2 = L.qf1, L.qf2
@@ -155,9 +154,9 @@ def test_batched_critics_give_the_two_critics_q_values_and_gradients(batched):
     separate = torch.stack([qf1(data.observations, data.actions), qf2(data.observations, data.actions)])
     q = both(data.observations, data.actions)
     torch.testing.assert_close(q, separate)
-    bench.critic_loss(separate, target).backward()
-    bench.critic_loss(q, target).backward()
-    if batched is bench.VmapCritics:
+    speed.critic_loss(separate, target).backward()
+    speed.critic_loss(q, target).backward()
+    if batched is speed.VmapCritics:
         grads = {name: p.grad for name, p in both.params.items()}
         for name, p in qf1.named_parameters():
             torch.testing.assert_close(grads[name][0], p.grad)
@@ -169,7 +168,7 @@ def test_batched_critics_give_the_two_critics_q_values_and_gradients(batched):
                 torch.testing.assert_close(both.biases[i].grad[k, 0], getattr(qf, layer).bias.grad)
 
 
-@pytest.mark.parametrize("algorithm", ALGORITHMS)
+@pytest.mark.parametrize("algorithm", available_algorithms())
 def test_every_script_runs_the_lean_update(tmp_path, algorithm, monkeypatch):
     """Six update steps (61..66, no logging step among them) of a tiny run, instrumented: frozen
     critics in the actor loss only, one actor pass per actor step, fused Adam, and no value read
@@ -177,8 +176,19 @@ def test_every_script_runs_the_lean_update(tmp_path, algorithm, monkeypatch):
     module = importlib.import_module(algorithm)
     starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
     extra = {"model_hidden_dim": 32} if "model_hidden_dim" in module.Args.__dataclass_fields__ else {}
-    args = module.Args(env="dual-arm-lift", seed=1, total_timesteps=66, batch_size=16, hidden_dim=32, buffer_size=1000,
-                       max_episode_steps=30, eval_frequency=0, runs_dir=str(tmp_path / "runs"), **{starts: 60}, **extra)
+    args = module.Args(
+        env="dual-arm-lift",
+        seed=1,
+        total_timesteps=66,
+        batch_size=16,
+        hidden_dim=32,
+        buffer_size=1000,
+        max_episode_steps=30,
+        eval_frequency=0,
+        runs_dir=str(tmp_path / "runs"),
+        **{starts: 60},
+        **extra,
+    )
     reads, critic_calls, actor_passes, fused = ScalarReads(), [], [0], []
 
     forward = module.SoftQNetwork.forward
@@ -220,24 +230,51 @@ def test_every_script_runs_the_lean_update(tmp_path, algorithm, monkeypatch):
     assert actor_passes[0] == 6 + 3 * 2
 
 
+def test_the_algorithm_list_is_the_scripts_that_define_one_and_an_unknown_name_is_refused():
+    assert sorted(speed.ALGORITHMS) == ["clas_sac", "laser_sac", "sac_fulldec", "sac_sharedq", "sac_single"]
+    with pytest.raises(SystemExit, match=r"unknown --algorithms value 'sac'; valid: clas_sac, laser_sac, "):
+        speed.defaults(speed.Args(algorithms=("sac_single", "sac")))
+
+
+def test_steps_per_second_is_the_median_blocks_rate_with_the_resets_untimed(monkeypatch):
+    clock, costs = [0.0], iter([1.0, 3.0, 2.0])  # seconds per step in each block
+    cost = [0.0]
+
+    def reset():
+        clock[0] += 100.0  # never timed
+        cost[0] = next(costs)
+
+    def step():
+        clock[0] += cost[0]
+
+    monkeypatch.setattr(speed.time, "perf_counter", lambda: clock[0])
+    assert speed.steps_per_second(step, reset, steps=4, blocks=3) == 0.5  # rates 1, 1/3, 1/2 steps/s
+
+
 @pytest.mark.parametrize("observability", ["partial", "full"])
 def test_clas_latent_layout_keeps_its_index_tensors_on_the_device(observability):
     # a host index into a device tensor is copied to the device at every call: a sync on a GPU
-    layout = envs.Layout((envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 10), slice(3, 5))), slice(10, 14))
+    agents = (envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 10), slice(3, 5)))
+    layout = envs.Layout(agents, slice(10, 14))
     latent = clas_sac.LatentLayout(layout, observability, device="meta")
     indices = latent.policy_obs + latent.decoder_obs + latent.decoder_latent + [latent.shared_latent]
     assert all(index.device.type == "meta" for index in indices)
 
 
 def test_train_table_times_each_script_at_one_and_two_envs_and_the_benchmark_schedule():
-    args = bench.defaults(bench.Args(tables=("train",), algorithms=("sac_single",), num_envs=(1, 2), train_steps=100, learning_starts=100))
-    table = bench.train_table(args)
+    args = speed.defaults(
+        speed.Args(tables=("train",), algorithms=("sac_single",), num_envs=(1, 2), train_steps=100, learning_starts=100)
+    )
+    table = speed.train_table(args)
     header, _, row = table.splitlines()[-3:]
-    assert header.startswith("| script | steps/s, 1 env | steps/s, 2 envs | 2 vs 1 | steps/s, benchmark schedule | benchmark vs 1 env |")
+    assert header.startswith(
+        "| script | steps/s, 1 env | steps/s, 2 envs | 2 vs 1 | steps/s, benchmark schedule | benchmark vs 1 env |"
+    )
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[0] == "`sac_single.py`"
     assert float(cells[1]) > 0 and float(cells[2]) > 0 and float(cells[4]) > 0
-    assert cells[3].endswith("x") and abs(float(cells[3][:-1]) - float(cells[2]) / float(cells[1])) < 0.02  # from unrounded rates
+    # the ratios are of the unrounded rates
+    assert cells[3].endswith("x") and abs(float(cells[3][:-1]) - float(cells[2]) / float(cells[1])) < 0.02
     assert cells[5].endswith("x") and abs(float(cells[5][:-1]) - float(cells[4]) / float(cells[1])) < 0.02
     assert 0 < float(cells[7]) < float(cells[6])  # the update: part of the step
     # sac_single at dual-arm-lift's sizes, batch 256: 0.66 GFLOP per update step (counted in issue #11)
@@ -245,9 +282,9 @@ def test_train_table_times_each_script_at_one_and_two_envs_and_the_benchmark_sch
 
 
 def test_flop_count_of_an_update_step_grows_with_the_batch():
-    args = bench.defaults(bench.Args())
+    args = speed.defaults(speed.Args())
     with tempfile.TemporaryDirectory() as runs_dir:
-        one = bench.flops_per_update_step("sac_single", args, runs_dir, starts=100, steps=20)
+        one = speed.flops_per_update_step("sac_single", args, runs_dir, starts=100, steps=20)
     # sac_single.py's update at batch 256 (obs 49, action 14, 256x256): critic step (forward both critics on the batch
     # and on next states, backward), actor step (forward + backward through both critics): counted, not modelled
     hidden, obs, act, batch = 256, 49, 14, 256

@@ -1,23 +1,13 @@
 """Speed of the project, measured side by side in one process and printed as Markdown tables.
 
-    python bench.py            # every table: about 12 minutes on the project's 2-core CPU (9 of them the train table)
-    python bench.py --quick    # fewer and shorter repetitions: about 3.5 minutes
-    python bench.py --tables update --updates 400
+    python speed.py            # every table: env, update, train
+    python speed.py --quick    # fewer and shorter repetitions
+    python speed.py --tables update --updates 400
 
-(a) `env`: env steps/s of each task: the lean step (the default), robosuite's step
-    (`gym.make(task, lean=False)`) and the raw physics (25 `mujoco.mj_step` calls on the task's
-    model), timed by envs.py's own `envs._speed` (median of blocks, resets not timed).
-(b) `update`: the SAC update of sac_single.py (the skeleton every algorithm script repeats)
-    against the plain, CleanRL-style update it replaced, at dual-arm-lift's sizes (obs 49,
-    action 14, two 256x256 critics, batch 256): each idea alone, all of them (the scripts),
-    ideas measured and left out, a profile of where the time goes, and the FLOP bound.
-(c) `train`: training steps/s of every algorithm script on dual-arm-lift after learning starts,
-    evaluation off: one update per step (`--num-envs` 1 by default; `--num-envs 1 2` adds a
-    column), and robosuite's SAC benchmark's schedule (2 updates after every 5th step, batch 128);
-    and each script's arithmetic per update step, counted in its own code (FlopCounterMode).
-
-Variants are interleaved round by round and summarised by their median, so a change in the
-machine's load hits them alike: compare ratios within one run, never numbers across runs.
+(a) `env`: env steps/s of each task (lean step, robosuite's step, raw physics). (b) `update`: sac_single.py's SAC
+update, built from its own loss functions, against the plain CleanRL-style update it replaced. (c) `train`: training
+steps/s of every algorithm script's own `main`, and its FLOP per update step. Variants are interleaved and summarised by
+their median: compare ratios within one run, never numbers across runs.
 """
 
 import copy
@@ -38,13 +28,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 import tyro
-from tensorboard.backend.event_processing import event_accumulator
 from torch.utils.flop_counter import FlopCounterMode
 
 import envs
 import sac_single
+from benchmark import available_algorithms
+from plot import read_scalars
 
-ALGORITHMS = ("sac_single", "laser_sac", "clas_sac", "sac_fulldec", "sac_sharedq")
+ALGORITHMS = tuple(available_algorithms())  # the scripts that define a module-level ALGORITHM
 TABLES = ("env", "update", "train")
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 
@@ -52,7 +43,7 @@ MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 @dataclass
 class Args:
     quick: bool = False
-    """fewer and shorter repetitions (about 3.5 minutes): env 3 x 100 steps, 60 updates, 300 training steps, no torch.compile row"""
+    """fewer and shorter repetitions: env 3 x 100 steps, 60 updates, 300 training steps, no torch.compile row"""
     tables: tuple[Literal["env", "update", "train"], ...] = TABLES
     """which tables to measure"""
     tasks: tuple[str, ...] = envs.TASK_IDS
@@ -62,17 +53,17 @@ class Args:
     env_blocks: int | None = None
     """env table: blocks, the median is reported (None: 5, --quick 3)"""
     updates: int | None = None
-    """update table: rounds; each round runs every variant for --policy-frequency steps (None: 200, --quick 60)"""
+    """update table: rounds; each round runs every variant for 2 env steps' updates (None: 200, --quick 60)"""
     train_steps: int | None = None
     """train table: steps timed after learning starts, per script (None: 1500, --quick 300)"""
     num_envs: tuple[int, ...] = (1,)
     """train table: the scripts' --num-envs values to time at one update per step (2 and more: one subprocess each)"""
-    algorithms: tuple[Literal["sac_single", "laser_sac", "clas_sac", "sac_fulldec", "sac_sharedq"], ...] = ALGORITHMS
-    """train table: the scripts to time"""
+    algorithms: tuple[str, ...] = ALGORITHMS
+    """train table: the algorithm scripts to time, by name without .py"""
     learning_starts: int | None = None
     """train table: random-action steps before the updates (LASER's and CLAS's --warmup-steps; None: 1000, --quick 500)"""
     compile: bool | None = None
-    """update table: also time the networks under torch.compile (None: yes, except with --quick; compiling takes 5-60 s)"""
+    """update table: also time the networks under torch.compile (None: yes, except with --quick)"""
     profile_rows: int = 12
     """update table: rows of the profiler's op table"""
     torch_threads: int = 1
@@ -82,7 +73,10 @@ class Args:
 
 
 def defaults(args):
-    """Fill the None fields from --quick."""
+    """Fill the None fields from --quick; SystemExit naming an unknown --algorithms value."""
+    for algorithm in args.algorithms:
+        if algorithm not in ALGORITHMS:
+            raise SystemExit(f"speed.py: unknown --algorithms value {algorithm!r}; valid: {', '.join(ALGORITHMS)}")
     quick = args.quick
     return replace(
         args,
@@ -102,6 +96,19 @@ def markdown(header, rows):
 
 # (a) env steps/s ---------------------------------------------------------------------------------
 
+
+def steps_per_second(step, reset, steps=200, blocks=5):
+    """Median steps/s of `step()` over `blocks` runs of `steps` steps (the resets not timed)."""
+    rates = []
+    for _ in range(blocks):
+        reset()
+        start = time.perf_counter()
+        for _ in range(steps):
+            step()
+        rates.append(steps / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
 def env_table(args):
     rng = np.random.default_rng(args.seed)
     rows = []
@@ -109,25 +116,43 @@ def env_table(args):
         rates = []
         for lean in (True, False):
             env = gym.make(task, lean=lean).unwrapped
-            rates.append(envs._speed(lambda: env.step(rng.uniform(-1, 1, env.action_space.shape)), env.reset,
-                                     args.env_steps, args.env_blocks))
+            rates.append(
+                steps_per_second(
+                    lambda: env.step(rng.uniform(-1, 1, env.action_space.shape)), env.reset, args.env_steps, args.env_blocks
+                )
+            )
             if lean:
                 env.close()
         model, data = env.sim_env.sim.model._model, env.sim_env.sim.data._data
-        physics = envs._speed(lambda: [mujoco.mj_step(model, data) for _ in range(env._substeps)], env.reset,
-                              args.env_steps, args.env_blocks)
+        physics = steps_per_second(
+            lambda: [mujoco.mj_step(model, data) for _ in range(env.substeps)], env.reset, args.env_steps, args.env_blocks
+        )
         env.close()
-        rows.append([task, f"{rates[0]:.0f}", f"{rates[1]:.0f}", f"{physics:.0f}", f"{rates[0] / rates[1]:.2f}x",
-                     f"{physics / rates[0]:.2f}x"])
+        rows.append(
+            [
+                task,
+                f"{rates[0]:.0f}",
+                f"{rates[1]:.0f}",
+                f"{physics:.0f}",
+                f"{rates[0] / rates[1]:.2f}x",
+                f"{physics / rates[0]:.2f}x",
+            ]
+        )
         print(f"  {task} done", flush=True)
-    return markdown(["task", "lean step", "robosuite step", "raw physics", "lean / robosuite",
-                     "lean cost / physics cost"], rows)
+    return markdown(
+        ["task", "lean step", "robosuite step", "raw physics", "lean / robosuite", "lean cost / physics cost"], rows
+    )
 
 
 # (b) the SAC update ------------------------------------------------------------------------------
+# The lean update is sac_single.py's own loss functions in its loop's order (the loop is main's, so it is written out
+# here). The plain variants are a frozen baseline: the update as sac_single.py had it at commit c5e057a8c26f, just
+# before the lean update landed (d2b33381a217): CleanRL's checked Normal, trainable critics in the actor step, a second
+# actor pass for the temperature loss, for-loop Adam.
+
 
 def validated_get_action(actor, x):
-    """sac_single.Actor.get_action as CleanRL writes it: torch's default argument checks in Normal."""
+    """sac_single.Actor.get_action as CleanRL writes it: torch's default argument checks in Normal (frozen baseline)."""
     mean, log_std = actor(x)
     std = log_std.exp()
     normal = torch.distributions.Normal(mean, std, validate_args=True)
@@ -155,21 +180,38 @@ def make_learner(env, seed=1, fused=True, hidden_dim=256, buffer_size=10_000):
     rb.actions.uniform_(-1, 1)
     rb.pos, rb.full = 0, True
     return SimpleNamespace(
-        actor=actor, qf1=qf1, qf2=qf2, qf1_target=qf1_target, qf2_target=qf2_target, rb=rb,
+        actor=actor,
+        qf1=qf1,
+        qf2=qf2,
+        qf1_target=qf1_target,
+        qf2_target=qf2_target,
+        rb=rb,
         q_optimizer=optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=3e-4, fused=fused),
         actor_optimizer=optim.Adam(list(actor.parameters()), lr=3e-4, fused=fused),
         a_optimizer=optim.Adam([log_alpha], lr=3e-4, fused=fused),
-        log_alpha=log_alpha, alpha=log_alpha.exp().detach(), target_entropy=-float(act_dim),
+        log_alpha=log_alpha,
+        alpha=log_alpha.exp().detach(),
+        target_entropy=-float(act_dim),
     )
 
 
-def sac_update(learner, global_step, freeze_critics=True, reuse_log_pi=True, validate_args=False,
-               batch_size=256, gamma=0.99, tau=0.005, policy_frequency=2):
-    """One step's update of sac_single.py, its lines in its order (keep them in step with it).
+def sac_update(
+    learner,
+    global_step,
+    freeze_critics=True,
+    reuse_log_pi=True,
+    validate_args=False,
+    batch_size=256,
+    gamma=0.99,
+    tau=0.005,
+    policy_frequency=2,
+):
+    """One step's update of sac_single.py: its loss functions, called in its loop's order.
 
     The defaults are the scripts' update; `freeze_critics=False, reuse_log_pi=False,
     validate_args=True` and a learner with `fused=False` give the plain, CleanRL-style update
-    they replaced. Returns the last losses and the log-probs the temperature loss used.
+    they replaced (the frozen baseline above). Returns the last losses and the log-probs the
+    temperature loss used.
     """
     L = learner
     get_action = validated_get_action if validate_args else sac_single.Actor.get_action
@@ -178,12 +220,14 @@ def sac_update(learner, global_step, freeze_critics=True, reuse_log_pi=True, val
         next_state_actions, next_state_log_pi, _ = get_action(L.actor, data.next_observations)
         qf1_next_target = L.qf1_target(data.next_observations, next_state_actions)
         qf2_next_target = L.qf2_target(data.next_observations, next_state_actions)
-        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - L.alpha * next_state_log_pi
-        next_q_value = data.rewards.flatten() + (1 - data.terminations.flatten()) * gamma * min_qf_next_target.view(-1)
+        next_q_value = sac_single.soft_bellman_target(
+            data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_state_log_pi, L.alpha, gamma
+        )
 
     qf1_a_values = L.qf1(data.observations, data.actions).view(-1)
     qf2_a_values = L.qf2(data.observations, data.actions).view(-1)
-    qf_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
+    qf1_loss, qf2_loss = sac_single.critic_losses(qf1_a_values, qf2_a_values, next_q_value)
+    qf_loss = qf1_loss + qf2_loss
     L.q_optimizer.zero_grad()
     qf_loss.backward()
     L.q_optimizer.step()
@@ -195,8 +239,7 @@ def sac_update(learner, global_step, freeze_critics=True, reuse_log_pi=True, val
             L.qf2.requires_grad_(False)
         for _ in range(policy_frequency):
             pi, log_pi, _ = get_action(L.actor, data.observations)
-            min_qf_pi = torch.min(L.qf1(data.observations, pi), L.qf2(data.observations, pi))
-            actor_loss = ((L.alpha * log_pi) - min_qf_pi).mean()
+            actor_loss = sac_single.policy_loss(log_pi, L.qf1(data.observations, pi), L.qf2(data.observations, pi), L.alpha)
             L.actor_optimizer.zero_grad()
             actor_loss.backward()
             L.actor_optimizer.step()
@@ -204,7 +247,7 @@ def sac_update(learner, global_step, freeze_critics=True, reuse_log_pi=True, val
             if not reuse_log_pi:  # CleanRL: a second forward pass of the updated actor
                 with torch.no_grad():
                     _, log_pi, _ = get_action(L.actor, data.observations)
-            alpha_loss = (-L.log_alpha.exp() * (log_pi.detach() + L.target_entropy)).mean()
+            alpha_loss = sac_single.temperature_loss(L.log_alpha, log_pi, L.target_entropy)
             L.a_optimizer.zero_grad()
             alpha_loss.backward()
             L.a_optimizer.step()
@@ -214,11 +257,8 @@ def sac_update(learner, global_step, freeze_critics=True, reuse_log_pi=True, val
             L.qf2.requires_grad_(True)
         out.update(actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(), alpha_log_pi=log_pi.detach())
 
-    with torch.no_grad():
-        for param, target_param in zip(L.qf1.parameters(), L.qf1_target.parameters()):
-            target_param.lerp_(param, tau)
-        for param, target_param in zip(L.qf2.parameters(), L.qf2_target.parameters()):
-            target_param.lerp_(param, tau)
+    sac_single.polyak_update(L.qf1, L.qf1_target, tau)
+    sac_single.polyak_update(L.qf2, L.qf2_target, tau)
     return out
 
 
@@ -264,8 +304,8 @@ class StackedCritics(nn.Module):
 
 
 def critic_loss(q_values, target):
-    """The critic loss of a (2, batch, 1) pair of Q-value columns."""
-    return F.mse_loss(q_values[0].view(-1), target) + F.mse_loss(q_values[1].view(-1), target)
+    """sac_single.py's critic loss of a (2, batch, 1) pair of Q-value columns."""
+    return sum(sac_single.critic_losses(q_values[0].view(-1), q_values[1].view(-1), target))
 
 
 def timed_rounds(functions, rounds, warmup=3):
@@ -302,10 +342,12 @@ def update_table(args):
     medians = timed_rounds(functions, args.updates)
     plain = medians["plain (CleanRL-style)"]
     rows = [[name, f"{t / policy_frequency * 1e3:.2f}", f"{t * 1e3:.2f}", f"{plain / t:.2f}x"] for name, t in medians.items()]
-    out.append(f"Median of {args.updates} rounds; one round = {policy_frequency} env steps' updates (a critic step each, "
-               f"then {policy_frequency} actor and temperature steps), obs {env.observation_space.shape[0]}, "
-               f"action {env.action_space.shape[0]}, batch 256, hidden 256, torch {torch.__version__}, "
-               f"{torch.get_num_threads()} thread(s).\n")
+    out.append(
+        f"Median of {args.updates} rounds; one round = {policy_frequency} env steps' updates (a critic step each, "
+        f"then {policy_frequency} actor and temperature steps), obs {env.observation_space.shape[0]}, "
+        f"action {env.action_space.shape[0]}, batch 256, hidden 256, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} thread(s).\n"
+    )
     out.append(markdown(["update", "ms per env step", f"ms per {policy_frequency} steps", "speed-up vs plain"], rows))
     if args.compile:
         out.append(f"\ntorch.compile: first {3} rounds (compilation) took {compile_s:.1f} s.")
@@ -316,21 +358,37 @@ def update_table(args):
     vmapped, stacked = VmapCritics(qf1, qf2), StackedCritics(qf1, qf2)
     data = learner.rb.sample(256)
     target = data.rewards.flatten()
+    obs, actions = data.observations, data.actions
     critic_functions = {
-        "two SoftQNetworks (the scripts)": lambda: critic_loss(torch.stack([qf1(data.observations, data.actions),
-                                                                             qf2(data.observations, data.actions)]), target).backward(),
-        "vmapped, stacked parameters (torch.func)": lambda: critic_loss(vmapped(data.observations, data.actions), target).backward(),
-        "stacked weights, batched matmul (baddbmm)": lambda: critic_loss(stacked(data.observations, data.actions), target).backward(),
+        "two SoftQNetworks (the scripts)": lambda: critic_loss(
+            torch.stack([qf1(obs, actions), qf2(obs, actions)]), target
+        ).backward(),
+        "vmapped, stacked parameters (torch.func)": lambda: critic_loss(vmapped(obs, actions), target).backward(),
+        "stacked weights, batched matmul (baddbmm)": lambda: critic_loss(stacked(obs, actions), target).backward(),
     }
     medians = timed_rounds(critic_functions, 3 * args.updates)
     separate = medians["two SoftQNetworks (the scripts)"]
-    out.append("\nThe twin critics batched into one module: the critic loss's forward and backward alone, "
-               f"median of {3 * args.updates} rounds.\n")
-    out.append(markdown(["critics", "ms", "speed-up vs two modules"],
-                        [[name, f"{t * 1e3:.3f}", f"{separate / t:.2f}x"] for name, t in medians.items()]))
+    out.append(
+        "\nThe twin critics batched into one module: the critic loss's forward and backward alone, "
+        f"median of {3 * args.updates} rounds.\n"
+    )
+    out.append(
+        markdown(
+            ["critics", "ms", "speed-up vs two modules"],
+            [[name, f"{t * 1e3:.3f}", f"{separate / t:.2f}x"] for name, t in medians.items()],
+        )
+    )
 
-    out.append("\n" + profile(learner, functions["lean: all four (the scripts' update)"], max(10, args.updates // 4),
-                              policy_frequency, args.profile_rows))
+    out.append(
+        "\n"
+        + profile(
+            learner,
+            functions["lean: all four (the scripts' update)"],
+            max(10, args.updates // 4),
+            policy_frequency,
+            args.profile_rows,
+        )
+    )
     env.close()
     return "\n".join(out)
 
@@ -361,31 +419,50 @@ def profile(learner, cycle, rounds, policy_frequency, rows):
         ("other tensor ops (elementwise, reductions, copies, indexing)", total_ops - matmul - adam),
         ("outside tensor ops (Python, autograd engine, dispatch, profiler overhead)", wall - total_ops),
     ]
-    table = markdown(["where the lean update's time goes", "ms per env step", "share"],
-                     [[name, f"{s / steps * 1e3:.2f}", f"{s / wall:.0%}"] for name, s in parts]
-                     + [["total (under the profiler)", f"{wall / steps * 1e3:.2f}", "100%"]])
+    table = markdown(
+        ["where the lean update's time goes", "ms per env step", "share"],
+        [[name, f"{s / steps * 1e3:.2f}", f"{s / wall:.0%}"] for name, s in parts]
+        + [["total (under the profiler)", f"{wall / steps * 1e3:.2f}", "100%"]],
+    )
     top = events.table(sort_by="self_cpu_time_total", row_limit=rows, max_name_column_width=40)
-    return (f"Profile of {rounds} rounds of the lean update (torch.profiler, CPU; times inflated by the profiler):\n\n"
-            f"{table}\n\nFLOP bound: the lean update does {flops_per_step / 1e6:.0f} MFLOP of matmuls per env step "
-            f"(torch.utils.flop_counter); at the {sgemm_rate / 1e9:.0f} GFLOP/s of a 256x256x256 sgemm timed now on "
-            f"this core that is {flops_per_step / sgemm_rate * 1e3:.2f} ms per env step.\n\n"
-            f"Top ops by self time:\n\n```\n{top}```")
+    return (
+        f"Profile of {rounds} rounds of the lean update (torch.profiler, CPU; times inflated by the profiler):\n\n"
+        f"{table}\n\nFLOP bound: the lean update does {flops_per_step / 1e6:.0f} MFLOP of matmuls per env step "
+        f"(torch.utils.flop_counter); at the {sgemm_rate / 1e9:.0f} GFLOP/s of a 256x256x256 sgemm timed now on "
+        f"this core that is {flops_per_step / sgemm_rate * 1e3:.2f} ms per env step.\n\n"
+        f"Top ops by self time:\n\n```\n{top}```"
+    )
 
 
 # (c) training steps/s of the scripts -------------------------------------------------------------
 
 # robosuite's SAC benchmark (shared/reference/README.md): 1,000 updates per 2,500 steps, batch 128, its learning rates
-BENCHMARK_SCHEDULE = dict(train_frequency=5, gradient_steps=2, batch_size=128, policy_frequency=1,
-                          target_network_frequency=5, policy_lr=1e-3, q_lr=5e-4)
+BENCHMARK_SCHEDULE = dict(
+    train_frequency=5,
+    gradient_steps=2,
+    batch_size=128,
+    policy_frequency=1,
+    target_network_frequency=5,
+    policy_lr=1e-3,
+    q_lr=5e-4,
+)
 
 
 def run_args(algorithm, args, runs_dir, total, learning_starts, **overrides):
     """Args of a dual-arm-lift run of `algorithm`, evaluation off, learning (LASER, CLAS: SAC) after `learning_starts`."""
     module = __import__(algorithm)
     starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
-    return module, module.Args(env="dual-arm-lift", seed=args.seed, total_timesteps=total, buffer_size=total + 1,
-                               eval_frequency=0, runs_dir=runs_dir, torch_threads=args.torch_threads,
-                               **{starts: learning_starts}, **overrides)
+    return module, module.Args(
+        env="dual-arm-lift",
+        seed=args.seed,
+        total_timesteps=total,
+        buffer_size=total + 1,
+        eval_frequency=0,
+        runs_dir=runs_dir,
+        torch_threads=args.torch_threads,
+        **{starts: learning_starts},
+        **overrides,
+    )
 
 
 def training_sps(algorithm, args, runs_dir, **overrides):
@@ -395,9 +472,7 @@ def training_sps(algorithm, args, runs_dir, **overrides):
     total = first + -(-args.train_steps // 100) * 100
     module, run = run_args(algorithm, args, runs_dir, total, args.learning_starts, **overrides)
     run_dir = module.main(run)
-    accumulator = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
-    accumulator.Reload()
-    wall = {event.step: event.wall_time for event in accumulator.Scalars("charts/SPS")}
+    wall = {event.step: event.wall_time for event in read_scalars(run_dir)["charts/SPS"]}
     return (total - first) / (wall[total] - wall[first])
 
 
@@ -424,32 +499,53 @@ def train_table(args):
             flops = flops_per_update_step(algorithm, args, runs_dir)
             update_s = 1 / sps[0] - 1 / idle_sps
             ratios = [f"{s / sps[0]:.2f}x" for s in sps[1:]]
-            rows.append([f"`{algorithm}.py`", *(f"{s:.1f}" for s in sps), *ratios, f"{bench_sps:.1f}",
-                         f"{bench_sps / sps[0]:.2f}x", f"{1e3 / sps[0]:.1f}", f"{update_s * 1e3:.1f}",
-                         f"{flops / 1e9:.2f}", f"{flops / update_s / 1e9:.0f}"])
+            rows.append(
+                [
+                    f"`{algorithm}.py`",
+                    *(f"{s:.1f}" for s in sps),
+                    *ratios,
+                    f"{bench_sps:.1f}",
+                    f"{bench_sps / sps[0]:.2f}x",
+                    f"{1e3 / sps[0]:.1f}",
+                    f"{update_s * 1e3:.1f}",
+                    f"{flops / 1e9:.2f}",
+                    f"{flops / update_s / 1e9:.0f}",
+                ]
+            )
             print(f"  {algorithm} done", flush=True)
     n = args.num_envs
-    header = ["script", *(f"steps/s, {k} env{'s' * (k > 1)}" for k in n), *(f"{k} vs {n[0]}" for k in n[1:]),
-              "steps/s, benchmark schedule", f"benchmark vs {n[0]} env{'s' * (n[0] > 1)}",
-              f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)", "ms per update",
-              "GFLOP per update", "GFLOP/s in the update"]
-    return (f"dual-arm-lift, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
-            f"training), then {args.train_steps} steps timed after the first 100; evaluation off, {args.torch_threads} "
-            "torch thread(s). The env columns: one update per environment step at every --num-envs, batch 256. "
-            "The benchmark schedule: one environment, robosuite's SAC benchmark's 2 updates after every 5th step, "
-            "batch 128 (`--train-frequency 5 --gradient-steps 2 --batch-size 128`). ms per update: the time per step "
-            "minus that of a run that acts but never updates (`--train-frequency 1000000000`). GFLOP per update: the "
-            "arithmetic of one step with one update, batch 256, counted with torch's FlopCounterMode in the script's "
-            "own code (the latent model's update included; choosing the action, under 1%, too); over the update's "
-            "time it gives the rate the update computes at.\n\n"
-            + markdown(header, rows))
+    header = [
+        "script",
+        *(f"steps/s, {k} env{'s' * (k > 1)}" for k in n),
+        *(f"{k} vs {n[0]}" for k in n[1:]),
+        "steps/s, benchmark schedule",
+        f"benchmark vs {n[0]} env{'s' * (n[0] > 1)}",
+        f"ms per step at {n[0]} env{'s' * (n[0] > 1)} (env step + action + update)",
+        "ms per update",
+        "GFLOP per update",
+        "GFLOP/s in the update",
+    ]
+    return (
+        f"dual-arm-lift, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
+        f"training), then {args.train_steps} steps timed after the first 100; evaluation off, {args.torch_threads} "
+        "torch thread(s). The env columns: one update per environment step at every --num-envs, batch 256. "
+        "The benchmark schedule: one environment, robosuite's SAC benchmark's 2 updates after every 5th step, "
+        "batch 128 (`--train-frequency 5 --gradient-steps 2 --batch-size 128`). ms per update: the time per step "
+        "minus that of a run that acts but never updates (`--train-frequency 1000000000`). GFLOP per update: the "
+        "arithmetic of one step with one update, batch 256, counted with torch's FlopCounterMode in the script's "
+        "own code (the latent model's update included; choosing the action, under 1%, too); over the update's "
+        "time it gives the rate the update computes at.\n\n" + markdown(header, rows)
+    )
 
 
 def main(args):
     args = defaults(args)
     torch.set_num_threads(args.torch_threads)
-    print(f"# bench.py{' --quick' if args.quick else ''}: torch {torch.__version__}, MuJoCo {mujoco.__version__}, "
-          f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f} at the start\n", flush=True)
+    print(
+        f"# speed.py{' --quick' if args.quick else ''}: torch {torch.__version__}, MuJoCo {mujoco.__version__}, "
+        f"{os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f} at the start\n",
+        flush=True,
+    )
     titles = {"env": "## (a) env steps/s", "update": "## (b) the SAC update", "train": "## (c) training steps/s"}
     functions = {"env": env_table, "update": update_table, "train": train_table}
     for table in TABLES:
