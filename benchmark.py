@@ -317,8 +317,8 @@ def run_local(commands, workers, logs, env=None, progress=True, resumed_from=Non
             # Short waits, never one without a timeout: the kernel may hand a signal to a worker thread, and Python
             # runs its handler only once the main thread executes again (issue 13: SIGTERM ignored under load).
             done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            bar.update(len(done))
-            if done:
+            if done:  # tqdm redraws on every call, even update(0)
+                bar.update(len(done))
                 bar.set_postfix(failed=sum(r.status == "FAILED" for r in results))
     except KeyboardInterrupt:
         stop_children()

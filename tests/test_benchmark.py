@@ -173,8 +173,9 @@ def test_local_grid_of_two_tiny_pendulum_runs_is_ok_and_leaves_finished_run_dirs
     runs = str(tmp_path / "runs")
     args = benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), seeds=(1, 2), extra=TINY, runs_dir=runs, workers=2)
     assert benchmark.main(args) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert out.count("| ok |") == 2 and "2 ok of 2 runs" in out
+    assert err.count("runs:") <= 6  # the bar is redrawn when a run ends, not at every wait of the loop
     for seed in (1, 2):
         log = os.path.join(runs, "logs", f"Pendulum-v1__sac_single__{seed}.log")
         assert log in out and "--seed" in read(log)
