@@ -68,6 +68,8 @@ class Args:
     """steps for the table `{out}_at_steps.md`: each seed's mean over (T - --window, T], and the mean over seeds"""
     window: int = 0
     """the window of --at-steps, in environment steps (0: the value logged at T itself)"""
+    decimals: int = 1
+    """decimals of the --at-steps table (2 or 3 for success rates)"""
     max_step: int | None = None
     """draw steps up to this one only, the reference's included (None: all)"""
     hline: tuple[str, ...] = ()
@@ -242,7 +244,7 @@ def window_mean(steps, values, at, window):
     return float(values[inside].mean()) if inside.any() else None
 
 
-def at_steps_table(curves, runs, reference, at_steps, window, label):
+def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1):
     """Markdown: per line and step T, each seed's window mean and the mean over seeds with its range."""
     lines_of = {}
     for run in runs:
@@ -261,11 +263,12 @@ def at_steps_table(curves, runs, reference, at_steps, window, label):
     for name, seeds in lines_of.items():
         table = {seed: [window_mean(st, v, t, window) for t in at_steps] for seed, (st, v) in sorted(seeds.items())}
         for seed, row in table.items():
-            out.append(f"| {name} | {seed} | " + " | ".join("-" if x is None else f"{x:.1f}" for x in row) + " |")
+            out.append(f"| {name} | {seed} | " + " | ".join("-" if x is None else f"{x:.{decimals}f}" for x in row) + " |")
         cells = []
         for i in range(len(at_steps)):
             got = [row[i] for row in table.values() if row[i] is not None]
-            cells.append(f"{np.mean(got):.1f} ({min(got):.1f}-{max(got):.1f})" if got else "-")
+            d = decimals
+            cells.append(f"{np.mean(got):.{d}f} ({min(got):.{d}f}-{max(got):.{d}f})" if got else "-")
         out.append(f"| {name} | mean of {len(table)} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
@@ -535,7 +538,7 @@ def main(args):
         )
     )
     if args.at_steps:
-        table = at_steps_table(curves, runs, reference, args.at_steps, args.window, args.reference_label)
+        table = at_steps_table(curves, runs, reference, args.at_steps, args.window, args.reference_label, args.decimals)
         atomic_write(f"{out}_at_steps.md", table)
         print(table)
     rows = summary_table(curves)
