@@ -304,7 +304,9 @@ def test_at_steps_table_is_each_seeds_window_mean_and_the_mean_over_seeds(tmp_pa
     assert "| peg / sac_single | 2 | 5.5 | 8.0 |" in table
     assert "| peg / sac_single | mean of 2 | 3.5 (1.5-5.5) | 5.8 (3.5-8.0) |" in table
     plot.main(plot.Args(str(tmp_path), at_steps=(10, 20), window=10, decimals=3, out=str(tmp_path / "fine")))
-    assert "| peg / sac_single | mean of 2 | 3.500 (1.500-5.500) | 5.750 (3.500-8.000) |" in read(tmp_path / "fine_at_steps.md")
+    assert "| peg / sac_single | mean of 2 | 3.500 (1.500-5.500) | 5.750 (3.500-8.000) |" in read(
+        tmp_path / "fine_at_steps.md"
+    )
 
 
 def test_read_scalars_gives_each_tags_events_with_wall_times_and_series_sorts_them_by_step(tmp_path):
