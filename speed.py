@@ -70,13 +70,17 @@ class Args:
     """CPU threads for torch, as the scripts' --torch-threads"""
     seed: int = 1
     """seed of the update table's networks and of the training runs"""
+    train_task: str = "dual-arm-lift"
+    """train table: the task of the training runs (any of envs.TASK_IDS, e.g. four-arm-lift)"""
 
 
 def defaults(args):
-    """Fill the None fields from --quick; SystemExit naming an unknown --algorithms value."""
+    """Fill the None fields from --quick; SystemExit naming an unknown --algorithms or --train-task value."""
     for algorithm in args.algorithms:
         if algorithm not in ALGORITHMS:
             raise SystemExit(f"speed.py: unknown --algorithms value {algorithm!r}; valid: {', '.join(ALGORITHMS)}")
+    if args.train_task not in envs.TASK_IDS:
+        raise SystemExit(f"speed.py: unknown --train-task {args.train_task!r}; valid: {', '.join(envs.TASK_IDS)}")
     quick = args.quick
     return replace(
         args,
@@ -449,11 +453,11 @@ BENCHMARK_SCHEDULE = dict(
 
 
 def run_args(algorithm, args, runs_dir, total, learning_starts, **overrides):
-    """Args of a dual-arm-lift run of `algorithm`, evaluation off, learning (LASER, CLAS: SAC) after `learning_starts`."""
+    """Args of a --train-task run of `algorithm`, evaluation off, learning (LASER, CLAS: SAC) after `learning_starts`."""
     module = __import__(algorithm)
     starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
     return module, module.Args(
-        env="dual-arm-lift",
+        env=args.train_task,
         seed=args.seed,
         total_timesteps=total,
         buffer_size=total + 1,
@@ -466,7 +470,7 @@ def run_args(algorithm, args, runs_dir, total, learning_starts, **overrides):
 
 
 def training_sps(algorithm, args, runs_dir, **overrides):
-    """Steps/s of one short training run on dual-arm-lift, from the wall times TensorBoard records
+    """Steps/s of one short training run on --train-task, from the wall times TensorBoard records
     with `charts/SPS` (every 100 steps), over the steps after the first 100 of learning."""
     first = -(-(args.learning_starts + 100) // 100) * 100  # a step that logs charts/SPS
     total = first + -(-args.train_steps // 100) * 100
@@ -526,7 +530,7 @@ def train_table(args):
         "GFLOP/s in the update",
     ]
     return (
-        f"dual-arm-lift, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
+        f"{args.train_task}, {args.learning_starts} random-action steps (LASER and CLAS: warm-up, their latent model "
         f"training), then {args.train_steps} steps timed after the first 100; evaluation off, {args.torch_threads} "
         "torch thread(s). The env columns: one update per environment step at every --num-envs, batch 256. "
         "The benchmark schedule: one environment, robosuite's SAC benchmark's 2 updates after every 5th step, "

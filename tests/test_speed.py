@@ -234,6 +234,8 @@ def test_the_algorithm_list_is_the_scripts_that_define_one_and_an_unknown_name_i
     assert sorted(speed.ALGORITHMS) == ["clas_sac", "laser_sac", "sac_fulldec", "sac_sharedq", "sac_single"]
     with pytest.raises(SystemExit, match=r"unknown --algorithms value 'sac'; valid: clas_sac, laser_sac, "):
         speed.defaults(speed.Args(algorithms=("sac_single", "sac")))
+    with pytest.raises(SystemExit, match=r"unknown --train-task 'Pendulum-v1'; valid: dual-arm-peg-in-hole, "):
+        speed.defaults(speed.Args(train_task="Pendulum-v1"))
 
 
 def test_steps_per_second_is_the_median_blocks_rate_with_the_resets_untimed(monkeypatch):
