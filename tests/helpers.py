@@ -56,23 +56,23 @@ def tiny_args(module, tmp_path, **overrides):
     return module.Args(**fields)
 
 
-def toy_args(module, tmp_path, start=100, **overrides):
-    """Args of a script for a tiny run of the toy task (cooperative-bar): 300 steps, 16-unit networks, updates (or the
-    latent model's warm-up's end) after `start` steps."""
+def toy_args(module, tmp_path, start=100, hidden=16, **overrides):
+    """Args of a script for a tiny run of the toy task (cooperative-bar): 300 steps, networks of `hidden` units (the
+    latent model's too), updates (or the latent model's warm-up's end) after `start` steps."""
     fields = module.Args.__dataclass_fields__
     args = dict(
         env="cooperative-bar",
         seed=1,
         total_timesteps=300,
         batch_size=32,
-        hidden_dim=16,
+        hidden_dim=hidden,
         buffer_size=1000,
         eval_frequency=0,
         runs_dir=str(tmp_path),
     )
     args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = start
     if "model_hidden_dim" in fields:
-        args["model_hidden_dim"] = 16
+        args["model_hidden_dim"] = hidden
     args.update(overrides)
     return module.Args(**args)
 

@@ -16,7 +16,7 @@ import importlib
 
 import pytest
 
-from helpers import scalars
+from helpers import scalars, toy_args
 
 THRESHOLD = -24.0
 SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
@@ -24,24 +24,20 @@ SCRIPTS = ("sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac")
 
 def toy_run(script, tmp_path, seed=1, **overrides):
     module = importlib.import_module(script)
-    fields = module.Args.__dataclass_fields__
-    args = dict(
-        env="cooperative-bar",
+    args = toy_args(
+        module,
+        tmp_path,
+        start=500,  # random steps or, for LASER and CLAS, the warm-up
+        hidden=64,
         seed=seed,
         total_timesteps=4000,
         batch_size=64,
-        hidden_dim=64,
         buffer_size=10_000,
         eval_frequency=4000,
         eval_episodes=20,
-        runs_dir=str(tmp_path),
+        **overrides,
     )
-    args["warmup_steps" if "warmup_steps" in fields else "learning_starts"] = 500
-    if "model_hidden_dim" in fields:
-        args["model_hidden_dim"] = 64
-    args.update(overrides)
-    run = module.main(module.Args(**args))
-    return scalars(run)["eval/episodic_return"][-1][1]
+    return scalars(module.main(args))["eval/episodic_return"][-1][1]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
