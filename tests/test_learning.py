@@ -6,7 +6,7 @@ earn -33.7 (std 12.8 per episode) and zero actions -27.8; a scripted controller 
 the mean action's return over 20 evaluation episodes after 4,000 steps (500 of them random or,
 for LASER and CLAS, the warm-up) is above -24, about 3 standard errors of a 20-episode mean above
 the zero action. Measured, seeds 1 and 2: SINGLE -14.8 and -14.5, SHARED_Q -13.2 and -17.0,
-FULL_DEC -9.6 and -11.1, LASER -14.6 and -14.7, CLAS -16.0 and -17.0 (LASER and CLAS at their
+FULL_DEC -9.6 and -11.1, LASER -14.2 and -14.6, CLAS -15.9 and -17.1 (LASER and CLAS at their
 defaults: the latent policies regularized towards the prior, the decoders trained by the ELBO
 alone). With the paper's entropy bonus in latent space CLAS ended at -56.0 and -71.2 and LASER
 at -55.2 and -22.8, below random or barely above it (README, CLAS design notes).
