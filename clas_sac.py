@@ -314,18 +314,17 @@ class Policy(nn.Module):
     def get_action(self, obs, shared_noise=None, kl_to=None):
         """`shared_noise`: the generator all agents' copies of pi_c draw from while acting (SharedNoise).
         `kl_to` (LatentActionModel.prior_kl): return each policy's KL(pi_k || p_k) in place of its log-probability."""
-        samples, log_probs, means, gaussians = [], [], [], []
-        for k, (actor, index) in enumerate(zip(self.actors, self.latent.policy_obs)):
+        mean, log_std = self.gaussians(obs)  # one forward pass of the policies serves the sample and the KL
+        sizes = self.latent.policy_sizes
+        samples, log_probs, means = [], [], []
+        for k, (actor, mean_k, log_std_k) in enumerate(zip(self.actors, mean.split(sizes, 1), log_std.split(sizes, 1))):
             generator = shared_noise if k == self.latent.shared_policy else None
-            gaussian = actor(obs[:, index])
-            v, log_prob, mean = actor.sample(*gaussian, generator)
+            v, log_prob, tanh_mean = actor.sample(mean_k, log_std_k, generator)
             samples.append(v)
             log_probs.append(log_prob)
-            means.append(mean)
-            gaussians.append(gaussian)
-        if kl_to is not None:  # one forward pass of the policies serves the sample and the KL
-            log_probs = [kl_to(obs, torch.cat([m for m, _ in gaussians], 1), torch.cat([s for _, s in gaussians], 1))]
-        return torch.cat(samples, 1), torch.cat(log_probs, 1), torch.cat(means, 1)
+            means.append(tanh_mean)
+        log_probs = torch.cat(log_probs, 1) if kl_to is None else kl_to(obs, mean, log_std)
+        return torch.cat(samples, 1), log_probs, torch.cat(means, 1)
 
     def get_mean_action(self, obs):
         """The mean latent action of every policy, drawing no noise from any random stream."""
