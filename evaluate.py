@@ -64,6 +64,9 @@ class Args:
     """output folder"""
     device: str = "cpu"
     """torch device of the policies"""
+    torch_threads: int = 1
+    """CPU threads for torch, as the scripts' flag (torch's default, one per core, made a 0.5 ms policy step take 65 ms
+    with training runs on the other cores)"""
 
 
 def load(path, env_id=None):
@@ -318,9 +321,13 @@ def main(args: Args):
         raise ValueError("give at least one checkpoint")
     if not (args.sweep or args.mask or args.latents or args.coordination or args.video):
         raise ValueError("nothing to do: choose one or more of --sweep --mask --latents --coordination --video")
-    if args.episodes <= 0 or args.max_lag < 0:
-        raise ValueError(f"need --episodes > 0 and --max-lag >= 0, got {args.episodes}, {args.max_lag}")
+    if args.episodes <= 0 or args.max_lag < 0 or args.torch_threads <= 0:
+        raise ValueError(
+            f"need --episodes > 0, --max-lag >= 0 and --torch-threads > 0, "
+            f"got {args.episodes}, {args.max_lag}, {args.torch_threads}"
+        )
     parse_ranges(args.force_ranges)
+    torch.set_num_threads(args.torch_threads)
     loaded = [load(path, args.env) for path in args.checkpoints]
     tasks = {checkpoint["env_id"] for _, checkpoint in loaded}
     if len(tasks) > 1:

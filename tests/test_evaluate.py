@@ -77,6 +77,19 @@ def test_masking_ablation_runs_both_settings(tmp_path, checkpoints):
     assert all(np.isfinite(r["mean_return"]) for r in rows)
 
 
+def test_evaluation_runs_torch_on_the_threads_it_is_given(tmp_path, checkpoints):
+    # torch's own default (a thread per core) made each policy step ~100x slower beside training runs
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        run(tmp_path, checkpoints[1:], mask=True, episodes=1, max_episode_steps=2)
+        assert torch.get_num_threads() == 1
+        run(tmp_path, checkpoints[1:], mask=True, episodes=1, max_episode_steps=2, torch_threads=2)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_latent_correlation_matches_an_independent_computation(tmp_path, checkpoints):
     rows = run(tmp_path, checkpoints[1:], latents=True, max_lag=5)["latents"]
     trace = np.load(tmp_path / "out" / "latents.npz")
@@ -116,6 +129,7 @@ def test_video_has_a_frame_per_step(tmp_path, checkpoints):
         (dict(latents=True), r"CLAS-only"),
         (dict(), r"nothing to do"),
         (dict(sweep=True, force_ranges=("300-350",)), r"'300-350': expected LO,HI"),
+        (dict(mask=True, torch_threads=0), r"--torch-threads > 0, got 2, 20, 0"),
     ],
 )
 def test_bad_requests_give_one_clear_error(tmp_path, checkpoints, flags, message):
