@@ -532,15 +532,16 @@ class ReplayBuffer:
         )
 
     def state_dict(self):
+        # clone: torch.save writes a slice's whole storage, all buffer_size rows (0.55 GB on a peg-in-hole run), not n
         n = self.size
         return {
             "pos": self.pos,
             "full": self.full,
-            "observations": self.observations[:n].cpu(),
-            "next_observations": self.next_observations[:n].cpu(),
-            "actions": self.actions[:n].cpu(),
-            "rewards": self.rewards[:n].cpu(),
-            "terminations": self.terminations[:n].cpu(),
+            "observations": self.observations[:n].cpu().clone(),
+            "next_observations": self.next_observations[:n].cpu().clone(),
+            "actions": self.actions[:n].cpu().clone(),
+            "rewards": self.rewards[:n].cpu().clone(),
+            "terminations": self.terminations[:n].cpu().clone(),
         }
 
     def load_state_dict(self, state):

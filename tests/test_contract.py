@@ -9,6 +9,7 @@ What is specific to one algorithm stays in its own test file.
 """
 
 import importlib
+import io
 import math
 import os
 
@@ -45,6 +46,19 @@ def multi(request):
 @pytest.fixture(scope="module", params=["laser_sac", "clas_sac"])
 def latent(request):
     return importlib.import_module(request.param)
+
+
+@pytest.mark.parametrize("script", ["sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac"])
+def test_a_saved_buffer_holds_only_its_filled_rows(script):
+    module = importlib.import_module(script)
+    rb = module.ReplayBuffer(100_000, 5, 2, "cpu")
+    rb.add(np.ones((3, 5)), np.ones((3, 5)), np.ones((3, 2)), np.ones(3), np.zeros(3))
+    saved = io.BytesIO()
+    torch.save(rb.state_dict(), saved)
+    assert saved.tell() < 20_000  # 3 rows; all 100k rows would be 5.6 MB
+    again = module.ReplayBuffer(100_000, 5, 2, "cpu")
+    again.load_state_dict(torch.load(io.BytesIO(saved.getvalue()), weights_only=True))
+    assert again.size == 3 and torch.equal(again.observations[:3], rb.observations[:3])
 
 
 @pytest.mark.parametrize("task", envs.TASK_IDS)
