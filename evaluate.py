@@ -72,7 +72,7 @@ class Args:
 def load(path, env_id=None):
     """(algorithm module, checkpoint): the algorithm read from the file, then its own checks."""
     try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
+        raw = torch.load(path, map_location="cpu", weights_only=True, mmap=True)  # mmap: reads no tensor data twice
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     algorithm = raw.get("algorithm") if isinstance(raw, dict) else None
