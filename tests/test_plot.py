@@ -309,6 +309,17 @@ def test_at_steps_table_is_each_seeds_window_mean_and_the_mean_over_seeds(tmp_pa
     )
 
 
+def test_at_steps_table_leaves_a_step_past_a_runs_end_empty_even_when_the_window_reaches_back_into_it(tmp_path):
+    write_run(str(tmp_path), "peg__sac_single__1__1700000000", {"eval/episodic_return": [(5, 1.0), (10, 3.0)]})
+    write_run(str(tmp_path), "peg__sac_single__2__1700000000", {"eval/episodic_return": [(5, 2.0), (10, 4.0), (15, 6.0)]})
+    plot.main(plot.Args(str(tmp_path), at_steps=(10, 15), window=10))
+    table = read(tmp_path / "rewards_at_steps.md")
+    # seed 1 ends at 10: its window (5, 15] holds the value at 10, but the run never reached 15
+    assert "| peg / sac_single | 1 | 2.0 | - |" in table
+    assert "| peg / sac_single | 2 | 3.0 | 5.0 |" in table
+    assert "| peg / sac_single | mean of 2 | 2.5 (2.0-3.0) | 5.0 (5.0-5.0) |" in table
+
+
 def test_read_scalars_gives_each_tags_events_with_wall_times_and_series_sorts_them_by_step(tmp_path):
     path = write_run(str(tmp_path), "run", {"a": [(0, 1.0), (10, 2.0)], "b": [(5, 3.0)]})
     scalars = plot.read_scalars(path)
