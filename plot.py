@@ -489,7 +489,8 @@ def plot(
     fig.suptitle(f"{key}: mean over seeds, band {band}", fontsize="medium")
     fig.tight_layout()
     for suffix in ("png", "pdf"):
-        atomic_write(f"{out}.{suffix}", lambda f, fmt=suffix: fig.savefig(f, format=fmt, dpi=150))
+        # bbox "tight": a long key's title wider than one panel is kept, not cut at the figure's edge
+        atomic_write(f"{out}.{suffix}", lambda f, fmt=suffix: fig.savefig(f, format=fmt, dpi=150, bbox_inches="tight"))
     return fig
 
 
