@@ -241,7 +241,7 @@ def load_reference(path, columns):
 def window_mean(steps, values, at, window):
     """Mean of the values logged in (at - window, at] (window 0: the value at `at`); None if there are none, or if
     the curve ends before `at` (a run stopped at 120k has no value at 150k, whatever its last 50k held)."""
-    if len(steps) == 0 or steps[-1] < at:  # steps are sorted (series)
+    if len(steps) == 0 or steps.max() < at:  # max, not [-1]: a CSV read back need not be sorted
         return None
     inside = (steps <= at) & (steps > at - window) if window > 0 else steps == at
     return float(values[inside].mean()) if inside.any() else None
