@@ -69,12 +69,14 @@ def weight_summary(checkpoint):
 def record_run(script, tmp_path):
     module = importlib.import_module(script)
     # the recording predates --latent-regularizer and --actor-trains-decoders (LASER, CLAS): its runs had the
-    # paper's entropy bonus and decoders trained by the actor loss too
+    # paper's entropy bonus and decoders trained by the actor loss too; and CLAS's v_i as large as u_i (7 joints)
     paper = (
         {"latent_regularizer": "entropy", "actor_trains_decoders": True}
         if "latent_regularizer" in module.Args.__dataclass_fields__
         else {}
     )
+    if "latent_agent_dim" in module.Args.__dataclass_fields__:
+        paper["latent_agent_dim"] = 7
     module, args = tiny_args(script, tmp_path, save_model=True, **paper)
     torch.set_num_threads(1)
     run_dir = module.main(args)
@@ -88,16 +90,19 @@ def test_default_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, 
     now = record_run(script, tmp_path)
     # every recorded key, and nothing else but the diagnostics logged since (which draw from their own stream)
     assert {tag for tag in now["scalars"] if not tag.startswith("diagnostics/")} == set(reference["scalars"])
+    # float32 kernels round differently on another CPU: on an AMD EPYC the recording (made on another machine)
+    # was matched to 5e-5 relative in a logged loss and 3.2e-7 in a weight sum; starting the updates one step later
+    # puts 29 of sac_single's 34 tensors and all 90 of clas_sac's outside these tolerances (measured there)
     for tag, events in reference["scalars"].items():
         assert [s for s, _ in now["scalars"][tag]] == [s for s, _ in events], tag
-        assert [v for _, v in now["scalars"][tag]] == pytest.approx([v for _, v in events], rel=1e-6, abs=1e-9), tag
+        assert [v for _, v in now["scalars"][tag]] == pytest.approx([v for _, v in events], rel=1e-4, abs=1e-6), tag
     assert now["weights"].keys() == reference["weights"].keys()
     for key, values in reference["weights"].items():
-        assert now["weights"][key] == pytest.approx(values, rel=1e-6, abs=1e-9), key
+        assert now["weights"][key] == pytest.approx(values, rel=1e-4, abs=1e-5), key
     # the comparison can fail: another seed's run differs from the recording
     other = tiny_args(script, tmp_path / "other", seed=2, save_model=True)
     other_weights = weight_summary(final_checkpoint(other[0].main(other[1])))
-    assert any(other_weights[k] != pytest.approx(v, rel=1e-6) for k, v in reference["weights"].items())
+    assert any(other_weights[k] != pytest.approx(v, rel=1e-4, abs=1e-5) for k, v in reference["weights"].items())
 
 
 def optimizer_steps(state):
