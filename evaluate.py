@@ -47,7 +47,7 @@ class Args:
     """CLAS only: reward and success with and without the shared latent v_c zeroed (mask.csv, mask.md)"""
     latents: bool = False
     """CLAS only, lift tasks: one episode's latent actions (latents.png, latents.npz) and each shared dimension's
-    best-lag correlation with the pot's height (latent_correlation.csv)"""
+    best-lag correlation with the pot's height, of the levels and of the per-step changes (latent_correlation.csv)"""
     max_lag: int = 20
     """largest lag (control steps, both signs) of the latent-height correlation"""
     coordination: bool = False
@@ -230,7 +230,10 @@ def mask_ablation(module, checkpoint, label, env, args, progress):
 
 def latent_analysis(module, checkpoint, env, args, stem):
     """CLAS, the first evaluation episode: its latent actions (latents.png, latents.npz), and per shared dimension the
-    lag of largest |corr(v_c[t], d[t + lag])| with the pot's height d, lag in [-max_lag, max_lag]."""
+    lag of largest |corr(v_c[t], d[t + lag])| with the pot's height d, lag in [-max_lag, max_lag]; and the same for the
+    per-step changes, corr(v_c[t] - v_c[t-1], d[t + lag] - d[t + lag - 1]). Two smooth signals correlate in level
+    whether or not one drives the other (a checkpoint that does not lift scored |r| up to 0.88 on dual-arm-lift, README);
+    their changes correlate only if they move together step by step."""
     policy = module.deterministic_policy(checkpoint, env, args.device)
     trace = run_episode(policy, env, episode_seeds(module, checkpoint, args.seed, 1)[0])
     latent = np.array(trace["latent"])  # (steps, latent_dim)
@@ -253,12 +256,23 @@ def latent_analysis(module, checkpoint, env, args, stem):
     ax_h.set_xlabel("control step")
     save_figure(fig, stem + "latents.png")
 
+    def best(x, y):  # (lag, corr) of the largest |corr| over the lags
+        lags, corrs = lagged_correlation(x, y, args.max_lag)
+        i = int(np.nanargmax(np.abs(corrs))) if np.isfinite(corrs).any() else 0
+        return int(lags[i]), float(corrs[i])
+
     rows = []
     for j, k in enumerate(shared):
-        lags, corrs = lagged_correlation(latent[:, k], height, args.max_lag)
-        best = int(np.nanargmax(np.abs(corrs))) if np.isfinite(corrs).any() else 0
+        (lag, corr), (lag_d, corr_d) = best(latent[:, k], height), best(np.diff(latent[:, k]), np.diff(height))
         rows.append(
-            {"dimension": f"v_c[{j}]", "latent_index": int(k), "best_lag": int(lags[best]), "correlation": float(corrs[best])}
+            {
+                "dimension": f"v_c[{j}]",
+                "latent_index": int(k),
+                "best_lag": lag,
+                "correlation": corr,
+                "best_lag_of_changes": lag_d,
+                "correlation_of_changes": corr_d,
+            }
         )
     return rows
 
@@ -376,7 +390,15 @@ def main(args: Args):
         write_table(
             os.path.join(args.out, "latent_correlation"),
             correlation_rows,
-            ["checkpoint", "dimension", "latent_index", "best_lag", "correlation"],
+            [
+                "checkpoint",
+                "dimension",
+                "latent_index",
+                "best_lag",
+                "correlation",
+                "best_lag_of_changes",
+                "correlation_of_changes",
+            ],
         )
         results["latents"] = correlation_rows
     for name in ("sweep", "mask", "latent_correlation"):
