@@ -14,9 +14,11 @@ latent model; then SAC trains the latent policies against a central twin critic 
 The buffer stores u, never v. While exploring, every agent's copy of pi_c draws from one identically seeded
 stream (`SharedNoise`), so their v_c agree without communication.
 
-Two defaults depart from the paper (docs/algorithms.md, "CLAS"): the latent policies are regularized towards
-the prior (KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, and the ELBO alone trains the decoders;
-`--latent-regularizer entropy --actor-trains-decoders` is the paper's behaviour.
+Four defaults depart from the paper (docs/algorithms.md, "CLAS"; measured on dual-arm-peg-in-hole, README): the
+latent policies are regularized towards the prior (KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, the
+ELBO alone trains the decoders, the warm-up is 20k steps instead of 100k, and each v_i has at most 3 entries instead
+of u_i's; `--latent-regularizer entropy --actor-trains-decoders --warmup-steps 100000 --latent-agent-dim 7` is the
+paper's behaviour on the Panda tasks (7 joints per arm).
 
     python clas_sac.py --env four-arm-lift --seed 1
     python clas_sac.py --env dual-arm-lift --observability full
@@ -97,8 +99,9 @@ class Args:
     """target smoothing coefficient (Haarnoja et al. 2018, Table 1)"""
     batch_size: int = 256
     """the batch size of samples from the replay memory (Haarnoja et al. 2018, Table 1)"""
-    warmup_steps: int = 100_000
-    """uniformly random actions for this many steps, training only the latent action model (the paper: 100k)"""
+    warmup_steps: int = 20_000
+    """uniformly random actions for this many steps, training only the latent action model (the paper: 100k, which
+    delays CLAS's SAC by 80k steps against the baselines for no gain on dual-arm-peg-in-hole: README)"""
     policy_lr: float = 3e-4
     """the learning rate of the policy network optimizer (Haarnoja et al. 2018, Table 1)"""
     q_lr: float = 3e-4
@@ -128,9 +131,9 @@ class Args:
     # CLAS: the latent action model
     observability: Literal["partial", "full"] = "partial"
     """partial: v = [v_1..v_N, v_c], pi_i(v_i | o_i) and a shared pi_c(v_c | o_c); full: v = v_c, one pi(v | o)"""
-    latent_agent_dim: int | None = None
-    """size of each agent's latent v_i (partial only); None: that agent's action size, so the decoders can reproduce the
-    warm-up's uniform actions"""
+    latent_agent_dim: int | None = 3
+    """size of each agent's latent v_i (partial only), at most that agent's action size; None: the action size, as the
+    paper (7 on the Panda tasks), which a long warm-up's uniform actions need; after the short one 3 learned better"""
     latent_shared_dim: int | None = None
     """size of the central latent v_c; None: 6 under partial observability (the paper's example: a wrench on the object), the
     joint action size under full"""
@@ -392,14 +395,14 @@ class LatentLayout:
     a host index into a device tensor would be copied there at every call, a sync.
     """
 
-    def __init__(self, layout, observability, latent_agent_dim=None, latent_shared_dim=None, device="cpu"):
+    def __init__(self, layout, observability, latent_agent_dim=Args.latent_agent_dim, latent_shared_dim=None, device="cpu"):
         obs_i = [torch.arange(a.obs.start, a.obs.stop, device=device) for a in layout.agents]
         obs_c = torch.arange(layout.shared_obs.start, layout.shared_obs.stop, device=device)
         obs_all = torch.arange(0, layout.shared_obs.stop, device=device)
         self.act_slices = [a.act for a in layout.agents]
         act_sizes = [a.act.stop - a.act.start for a in layout.agents]
         if observability == "partial":
-            agent_sizes = [latent_agent_dim or size for size in act_sizes]
+            agent_sizes = [size if latent_agent_dim is None else min(latent_agent_dim, size) for size in act_sizes]
             shared_size = latent_shared_dim or 6
             self.policy_obs = obs_i + [obs_c]  # pi_i(v_i | o_i), then pi_c(v_c | o_c); the prior likewise
             self.policy_sizes = agent_sizes + [shared_size]
@@ -763,7 +766,7 @@ def check_args(args):
         raise ValueError(f"need 0 <= --gamma <= 1 and 0 < --tau <= 1, got gamma={args.gamma}, tau={args.tau}")
     if args.save_buffer and not args.save_model:
         raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
-    if args.observability == "full" and args.latent_agent_dim is not None:
+    if args.observability == "full" and args.latent_agent_dim != Args.latent_agent_dim:
         raise ValueError(
             f"--latent-agent-dim={args.latent_agent_dim} sizes v_i, which exists only with --observability partial"
         )

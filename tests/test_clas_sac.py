@@ -48,11 +48,19 @@ def modules(observability="partial", seed=0, hidden=32, decoder_std=clas_sac.Arg
 
 def test_latent_layout_partial_and_full():
     latent = clas_sac.LatentLayout(LAYOUT, "partial")
-    assert latent.policy_sizes == [3, 2, 6]  # v_i sized like u_i by default, then v_c
+    assert latent.policy_sizes == [3, 2, 6]  # v_i: min(3, |u_i|) by default, then v_c
     assert [o.tolist() for o in latent.policy_obs] == [list(range(0, 5)), list(range(5, 10)), list(range(10, 14))]
     assert latent.decoder_obs[1].tolist() == list(range(5, 10)) + list(range(10, 14))  # decoder 2: (o_2, o_c)
     assert latent.decoder_latent[1].tolist() == [3, 4, 5, 6, 7, 8, 9, 10]  # (v_2, v_c)
     assert latent.shared_latent.tolist() == [5, 6, 7, 8, 9, 10]
+    # two 7-joint arms, as the Panda tasks: v_i capped at 3 by default, the paper's v_i = u_i one flag away
+    panda = envs.Layout(
+        (envs.Agent("A", slice(0, 9), slice(0, 7)), envs.Agent("B", slice(9, 18), slice(7, 14))), slice(18, 30)
+    )
+    assert clas_sac.LatentLayout(panda, "partial").policy_sizes == [3, 3, 6]
+    assert clas_sac.LatentLayout(panda, "partial", latent_agent_dim=7).policy_sizes == [7, 7, 6]
+    assert clas_sac.LatentLayout(panda, "partial", latent_agent_dim=None).policy_sizes == [7, 7, 6]  # the paper's
+    assert clas_sac.LatentLayout(LAYOUT, "partial", latent_agent_dim=7).policy_sizes == [3, 2, 6]  # at most |u_i|
     full = clas_sac.LatentLayout(LAYOUT, "full", latent_shared_dim=4)
     assert full.policy_sizes == [4] and full.policy_obs[0].tolist() == list(range(14))
     assert all(
@@ -220,7 +228,7 @@ def test_same_seed_same_numbers_and_resume_matches(tmp_path):
 def test_save_latents_writes_the_evaluation_episode(tmp_path):
     run_dir = clas_sac.main(tiny_args(tmp_path, eval_frequency=120, save_latents=True))
     trace = np.load(os.path.join(run_dir, "latents", "step_120.npz"))
-    assert trace["latent"].shape == (30, 7 + 7 + 6) and trace["action"].shape == (30, 14) and trace["obs"].shape == (30, 49)
+    assert trace["latent"].shape == (30, 3 + 3 + 6) and trace["action"].shape == (30, 14) and trace["obs"].shape == (30, 49)
     assert np.abs(trace["latent"]).max() < 1 and np.abs(trace["action"]).max() <= 1
 
 

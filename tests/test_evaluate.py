@@ -94,18 +94,36 @@ def test_latent_correlation_matches_an_independent_computation(tmp_path, checkpo
     rows = run(tmp_path, checkpoints[1:], latents=True, max_lag=5)["latents"]
     trace = np.load(tmp_path / "out" / "latents.npz")
     latent, height = trace["latent"], trace["pot_height"]
-    assert latent.shape == (25, 7 + 7 + 6) and len(rows) == 6
+    assert latent.shape == (25, 3 + 3 + 6) and len(rows) == 6
     assert (tmp_path / "out" / "latents.png").stat().st_size > 0
+
+    def corr(x, y, lag):  # corr(x[t], y[t + lag]) by the textbook formula
+        a, b = (x[: len(x) - lag], y[lag:]) if lag >= 0 else (x[-lag:], y[: len(y) + lag])
+        a, b = a - a.mean(), b - b.mean()
+        return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
     for row in rows:
         x = latent[:, row["latent_index"]].astype(np.float64)
+        for suffix, (a, b) in (("", (x, height)), ("_of_changes", (np.diff(x), np.diff(height)))):
+            lag, value = row["best_lag" + suffix], row["correlation" + suffix]
+            assert value == pytest.approx(corr(a, b, lag), abs=1e-9)
+            assert abs(value) >= max(abs(corr(a, b, k)) for k in range(-5, 6)) - 1e-12
 
-        def corr(lag):  # corr(x[t], d[t + lag]) by the textbook formula
-            a, b = (x[: len(x) - lag], height[lag:]) if lag >= 0 else (x[-lag:], height[: len(height) + lag])
-            a, b = a - a.mean(), b - b.mean()
-            return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
 
-        assert row["correlation"] == pytest.approx(corr(row["best_lag"]), abs=1e-9)
-        assert abs(row["correlation"]) >= max(abs(corr(lag)) for lag in range(-5, 6)) - 1e-12
+def test_changes_separate_a_driven_signal_from_two_independent_smooth_ones():
+    # two independent random walks correlate in level (spurious regression); their steps do not. A height that
+    # follows the latent's steps 3 control steps later correlates in its steps, at that lag.
+    rng = np.random.default_rng(0)
+    v, other = np.cumsum(rng.normal(size=(2, 200)), axis=1)
+    driven = np.concatenate([np.zeros(3), v[:-3]]) + 0.1 * rng.normal(size=200)
+
+    def best(x, y):
+        lags, corrs = evaluate.lagged_correlation(x, y, 20)
+        return lags[np.nanargmax(np.abs(corrs))], np.nanmax(np.abs(corrs))
+
+    assert best(v, other)[1] > 0.5 and best(np.diff(v), np.diff(other))[1] < 0.3
+    lag, r = best(np.diff(v), np.diff(driven))
+    assert lag == 3 and r > 0.9
 
 
 def test_coordination_plot_has_a_panel_per_joint_and_arm(tmp_path, checkpoints):
