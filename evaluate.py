@@ -129,8 +129,10 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-def write_table(path_stem, rows, columns, markdown=None):
-    """rows (list of dicts) as CSV, and as a Markdown table (or the `markdown` text given)."""
+def write_table(path_stem, rows, columns=None, markdown=None):
+    """rows (list of dicts) as CSV, and as a Markdown table (or the `markdown` text given); columns: the first row's
+    keys, in their order, unless given."""
+    columns = columns or list(rows[0])
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=columns)
     writer.writeheader()
@@ -384,22 +386,10 @@ def main(args: Args):
                 write_video(module, checkpoint, env_id, args, stem + "episode.mp4")
         env.close()
     if args.mask:
-        write_table(os.path.join(args.out, "mask"), mask_rows, ["checkpoint", "shared_latent", "mean_return", "success_rate"])
+        write_table(os.path.join(args.out, "mask"), mask_rows)
         results["mask"] = mask_rows
     if args.latents:
-        write_table(
-            os.path.join(args.out, "latent_correlation"),
-            correlation_rows,
-            [
-                "checkpoint",
-                "dimension",
-                "latent_index",
-                "best_lag",
-                "correlation",
-                "best_lag_of_changes",
-                "correlation_of_changes",
-            ],
-        )
+        write_table(os.path.join(args.out, "latent_correlation"), correlation_rows)  # rows: checkpoint first
         results["latents"] = correlation_rows
     for name in ("sweep", "mask", "latent_correlation"):
         if os.path.exists(os.path.join(args.out, name + ".md")):
