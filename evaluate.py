@@ -389,7 +389,8 @@ def main(args: Args):
         write_table(os.path.join(args.out, "mask"), mask_rows)
         results["mask"] = mask_rows
     if args.latents:
-        write_table(os.path.join(args.out, "latent_correlation"), correlation_rows)  # columns: the rows' keys, checkpoint first
+        # columns: the rows' keys, checkpoint first
+        write_table(os.path.join(args.out, "latent_correlation"), correlation_rows)
         results["latents"] = correlation_rows
     for name in ("sweep", "mask", "latent_correlation"):
         if os.path.exists(os.path.join(args.out, name + ".md")):
