@@ -853,6 +853,11 @@ def main(args: Args) -> str:
     checkpoint = None
     if args.resume is not None:
         checkpoint = load_checkpoint(args.resume, args.env)
+        if checkpoint.get("policy_only"):
+            raise ValueError(
+                f"--resume {args.resume}: a policy-only export (evaluate.py --export) holds no critic, optimizer or "
+                "buffer; resume from a training checkpoint"
+            )
         for name, before in (("latent_regularizer", "entropy"), ("actor_trains_decoders", True)):  # flags added later:
             checkpoint["args"].setdefault(name, before)  # a checkpoint without one ran as the flag's value `before`
         changed = {

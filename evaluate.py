@@ -2,6 +2,8 @@
 
     python evaluate.py FULL_DEC.pt SHARED_Q.pt CLAS.pt --sweep          # the robustness table, side by side
     python evaluate.py CLAS.pt --mask --latents --coordination --video  # CLAS's analyses and an MP4
+    python evaluate.py --env four-arm-lift --baselines random zero      # the policies every table is read against
+    python evaluate.py CLAS.pt --export results/four-arm-lift/agents    # the policy alone, loadable like a checkpoint
 
 Each checkpoint is loaded and turned into its mean-action policy by its own algorithm script. Episodes are the
 training run's evaluation episodes: episode k resets with the script's `episode_seed(seed, 1, k)`, `seed` the run's
@@ -15,6 +17,7 @@ import importlib
 import io
 import os
 from dataclasses import dataclass
+from typing import Literal
 
 import gymnasium as gym
 import matplotlib
@@ -29,14 +32,15 @@ from tqdm import tqdm  # noqa: E402
 import envs  # noqa: E402
 from benchmark import available_algorithms  # noqa: E402
 from plot import atomic_path, atomic_write  # noqa: E402  (temporary file, then rename)
+from sac_single import episode_seed  # noqa: E402  (every script's episode_seed is this one, line for line)
 
 EVAL_STREAM = 1  # the scripts' episode_seed stream of their evaluation episodes
 
 
 @dataclass
 class Args:
-    checkpoints: tyro.conf.Positional[tuple[str, ...]]
-    """checkpoint files (`--save-model` output of any algorithm script), all for the same task"""
+    checkpoints: tyro.conf.Positional[tuple[str, ...]] = ()
+    """checkpoint files (`--save-model` output of any algorithm script, or an --export), all for the same task"""
     env: str | None = None
     """the task the checkpoints must be for (None: the one they name)"""
     sweep: bool = False
@@ -54,6 +58,14 @@ class Args:
     """commanded against achieved joint velocity of every joint of every joint-velocity arm (coordination.png)"""
     video: bool = False
     """an MP4 of one episode per checkpoint (episode.mp4, offscreen EGL rendering)"""
+    export: str | None = None
+    """write each checkpoint's policy alone into this folder as {algorithm}_seed{seed}_step{step}.pt: the entries its
+    script's deterministic_policy reads and the run's identity, no critic, optimizer, RNG state or buffer"""
+    baselines: tuple[Literal["random", "zero"], ...] = ()
+    """policies without a checkpoint, on --env: uniform random actions, the zero action (baselines.csv, baselines.md)"""
+    baseline_seeds: tuple[int, ...] = (1, 2, 3)
+    """--baselines: the run seeds whose evaluation episodes are played, --episodes of each (episode k of seed s resets
+    with episode_seed(s, 1, k), as the training evaluation of a run with seed s)"""
     episodes: int = 10
     """episodes per force range and per masking setting (the paper: 10)"""
     max_episode_steps: int | None = None
@@ -213,6 +225,76 @@ def sweep(loaded, labels, env_id, args, progress):
     return rows
 
 
+def baseline_policy(name, action_space, rng):
+    """A policy without a checkpoint, obs -> (action, None): uniform random actions drawn from `rng`, or zero."""
+    if name == "zero":
+        zero = np.zeros(action_space.shape, dtype=action_space.dtype)
+        return lambda obs: (zero, None)
+    return lambda obs: (rng.uniform(action_space.low, action_space.high).astype(action_space.dtype), None)
+
+
+def baselines(env_id, args, progress):
+    """Mean episode reward and success of each --baselines policy on the evaluation episodes of each --baseline-seeds
+    run, a row per policy and seed (baselines.csv, baselines.md); on the lifts also the pot's highest point. Episode k
+    of seed s resets as the training evaluation's and draws its random actions from default_rng([s, k])."""
+    env = make_env(env_id, args.max_episode_steps)
+    rows = []
+    for name in args.baselines:
+        for seed in args.baseline_seeds:
+            traces = [
+                run_episode(baseline_policy(name, env.action_space, np.random.default_rng([seed, k])), env, reset_seed)
+                for k, reset_seed in enumerate(episode_seed(seed, EVAL_STREAM, k) for k in range(args.episodes))
+            ]
+            progress.update(args.episodes)
+            returns = [t["return"] for t in traces]
+            row = {
+                "policy": name,
+                "seed": seed,
+                "episodes": args.episodes,
+                "mean_return": float(np.mean(returns)),
+                "std_return": float(np.std(returns)),
+                "success_rate": float(np.mean([t["success"] for t in traces])),
+            }
+            if "pot_height" in traces[0]["info"][0]:
+                row["max_pot_height"] = max(info["pot_height"] for t in traces for info in t["info"])
+            rows.append(row)
+    env.close()
+    write_table(os.path.join(args.out, "baselines"), rows)
+    return rows
+
+
+class ReadRecorder(dict):
+    """A checkpoint that notes which of its entries are read: deterministic_policy reads what acting needs."""
+
+    def __init__(self, checkpoint):
+        super().__init__(checkpoint)
+        self.read = set()
+
+    def __getitem__(self, key):
+        self.read.add(key)
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):
+        self.read.add(key)
+        return super().get(key, default)
+
+
+IDENTITY = ("algorithm", "format", "env_id", "args", "run_name", "global_step")  # what load() and the labels read
+
+
+def export_agent(module, checkpoint, env, folder):
+    """Write the checkpoint's policy alone (the entries its script's deterministic_policy reads, and the run's
+    identity) to `folder`/{algorithm}_seed{seed}_step{step}.pt; a training script refuses to --resume from it."""
+    recorder = ReadRecorder(checkpoint)
+    module.deterministic_policy(recorder, env)
+    agent = {key: checkpoint[key] for key in (*IDENTITY, *sorted(recorder.read - set(IDENTITY)))}
+    agent["policy_only"] = True
+    name = f"{checkpoint['algorithm']}_seed{checkpoint['args']['seed']}_step{checkpoint['global_step']}.pt"
+    path = os.path.join(folder, name)
+    atomic_write(path, lambda f: torch.save(agent, f))
+    return path
+
+
 def mask_ablation(module, checkpoint, label, env, args, progress):
     """CLAS: episode reward and success with v_c as learned and zeroed."""
     rows = []
@@ -333,10 +415,17 @@ def write_video(module, checkpoint, env_id, args, path):
 
 def main(args: Args):
     """Run what the flags ask for; every check that can fail runs before anything is written."""
-    if not args.checkpoints:
-        raise ValueError("give at least one checkpoint")
-    if not (args.sweep or args.mask or args.latents or args.coordination or args.video):
-        raise ValueError("nothing to do: choose one or more of --sweep --mask --latents --coordination --video")
+    analyses = args.sweep or args.mask or args.latents or args.coordination or args.video or args.export is not None
+    if not (analyses or args.baselines):
+        raise ValueError(
+            "nothing to do: choose one or more of --sweep --mask --latents --coordination --video --export --baselines"
+        )
+    if analyses and not args.checkpoints:
+        raise ValueError("give at least one checkpoint (--baselines alone needs none, only --env)")
+    if args.baselines and not args.checkpoints and args.env not in gym.registry:
+        raise ValueError(f"--baselines without a checkpoint needs --env, one of {envs.TASK_IDS}; got {args.env!r}")
+    if args.baselines and not args.baseline_seeds:
+        raise ValueError("--baselines needs at least one --baseline-seeds")
     if args.episodes <= 0 or args.max_lag < 0 or args.torch_threads <= 0:
         raise ValueError(
             f"need --episodes > 0, --max-lag >= 0 and --torch-threads > 0, "
@@ -345,7 +434,7 @@ def main(args: Args):
     parse_ranges(args.force_ranges)
     torch.set_num_threads(args.torch_threads)
     loaded = [load(path, args.env) for path in args.checkpoints]
-    tasks = {checkpoint["env_id"] for _, checkpoint in loaded}
+    tasks = {checkpoint["env_id"] for _, checkpoint in loaded} or {args.env}
     if len(tasks) > 1:
         raise ValueError(f"the checkpoints are for different tasks {sorted(tasks)}: evaluate one task at a time")
     env_id = tasks.pop()
@@ -363,10 +452,19 @@ def main(args: Args):
         labels = [f"{checkpoint['algorithm']} ({checkpoint['run_name']})" for _, checkpoint in loaded]
 
     os.makedirs(args.out, exist_ok=True)
+    results = {}
+    if args.export is not None:
+        os.makedirs(args.export, exist_ok=True)
+        env = make_env(env_id)
+        results["export"] = [export_agent(module, checkpoint, env, args.export) for module, checkpoint in loaded]
+        env.close()
+        print("wrote " + ", ".join(results["export"]))
     n_ranges = len(parse_ranges(args.force_ranges))
     total = (args.sweep * n_ranges * len(loaded) + args.mask * 2 * len(loaded)) * args.episodes
-    results = {}
+    total += len(args.baselines) * len(args.baseline_seeds) * args.episodes
     with tqdm(total=total, desc="episodes", dynamic_ncols=True) as progress:
+        if args.baselines:
+            results["baselines"] = baselines(env_id, args, progress)
         if args.sweep:
             results["sweep"] = sweep(loaded, labels, env_id, args, progress)
         env = make_env(env_id, args.max_episode_steps)
@@ -392,7 +490,7 @@ def main(args: Args):
         # columns: the rows' keys, checkpoint first
         write_table(os.path.join(args.out, "latent_correlation"), correlation_rows)
         results["latents"] = correlation_rows
-    for name in ("sweep", "mask", "latent_correlation"):
+    for name in ("baselines", "sweep", "mask", "latent_correlation"):
         if os.path.exists(os.path.join(args.out, name + ".md")):
             print(open(os.path.join(args.out, name + ".md")).read())
     return results

@@ -6,6 +6,8 @@
     python plot.py runs --export-csv "results/{task}/{algo}_seed{seed}.csv"    # each run's evaluation curve
     python plot.py results/robosuite-benchmark --per-seed --at-steps 50000 100000 --window 12500 \
         --reference ../shared/reference/robosuite-benchmark-sac-TwoArmPegInHole-PandaPanda-OSC_POSE.csv
+    python plot.py results/four-arm-lift --at-steps 100000 200000 --window 12500 \
+        --baselines results/four-arm-lift/baselines.csv --compare clas_sac:sac_single   # Welch's 95% interval
 
 Every run directory `{env}__{exp_name}__{seed}__{time}` (as the scripts name them) is one seed of the line (task,
 algorithm); those holding `INCOMPLETE` are skipped unless `--include-incomplete`. A folder of `{algo}_seed{k}.csv`
@@ -28,6 +30,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import tyro
 from matplotlib.ticker import EngFormatter, MaxNLocator
+from scipy import stats
 from tensorboard.backend.event_processing import event_accumulator
 
 DDOF = 0  # population std over seeds, the convention of rl-baselines3-zoo's tables
@@ -74,6 +77,12 @@ class Args:
     """draw steps up to this one only, the reference's included (None: all)"""
     hline: tuple[str, ...] = ()
     """horizontal lines in every panel, each LABEL=VALUE, e.g. "uniform random actions=195.6" (a baseline's return)"""
+    baselines: str | None = None
+    """a CSV of untrained policies (`evaluate.py --baselines`: policy, seed, mean_return, success_rate): a line per
+    policy in every panel (mean over its seeds) and its rows in the --at-steps table, the same at every step"""
+    compare: tuple[str, ...] = ()
+    """pairs A:B of algorithms, e.g. clas_sac:sac_single: the --at-steps table adds, per task and step, A's mean minus
+    B's with Welch's 95% interval over the seeds' window means"""
 
 
 @dataclass
@@ -247,14 +256,58 @@ def window_mean(steps, values, at, window):
     return float(values[inside].mean()) if inside.any() else None
 
 
-def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1):
-    """Markdown: per line and step T, each seed's window mean and the mean over seeds with its range."""
+BASELINE_COLUMNS = {"eval/episodic_return": "mean_return", "eval/success_rate": "success_rate"}
+
+
+def load_baselines(path, key):
+    """{policy: {seed: value}} of `evaluate.py --baselines`'s CSV, the column that matches `key`."""
+    if key not in BASELINE_COLUMNS:
+        raise SystemExit(f"plot.py: --baselines holds {sorted(BASELINE_COLUMNS)}, not {key!r}")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or not {"policy", "seed", BASELINE_COLUMNS[key]} <= set(rows[0]):
+        raise SystemExit(f"plot.py: --baselines {path!r} is not evaluate.py --baselines output (policy, seed, ...)")
+    table = {}
+    for row in rows:
+        table.setdefault(row["policy"], {})[int(row["seed"])] = float(row[BASELINE_COLUMNS[key]])
+    return table
+
+
+def welch_interval(a, b, confidence=0.95):
+    """(mean(a) - mean(b), low, high): the difference of two means and its Welch-Satterthwaite interval (sample
+    variances, ddof=1; each side needs two values)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    var_a, var_b = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    diff, se = a.mean() - b.mean(), np.sqrt(var_a + var_b)
+    if se == 0:
+        return float(diff), float(diff), float(diff)
+    df = (var_a + var_b) ** 2 / (var_a**2 / (len(a) - 1) + var_b**2 / (len(b) - 1))
+    half = stats.t.ppf(0.5 + confidence / 2, df) * se
+    return float(diff), float(diff - half), float(diff + half)
+
+
+def parse_compare(texts):
+    """[(a, b)] from A:B strings; SystemExit naming a bad one."""
+    pairs = [tuple(text.split(":")) for text in texts]
+    for text, pair in zip(texts, pairs):
+        if len(pair) != 2 or not all(pair):
+            raise SystemExit(f"plot.py: bad --compare {text!r}: expected A:B, e.g. clas_sac:sac_single")
+    return pairs
+
+
+def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1, baselines=None, compare=()):
+    """Markdown: per line and step T, each seed's window mean and the mean over seeds with its range; `baselines`
+    ({policy: {seed: value}}) as lines that hold one value at every step; for each (A, B) of `compare` and each task
+    holding both, A's mean minus B's with Welch's 95% interval."""
     lines_of = {}
     for run in runs:
         if run.steps is not None and (run.task, run.algo) in curves:
             lines_of.setdefault(f"{run.task} / {run.algo}", {})[run.seed] = (run.steps, run.values)
     if reference is not None:
         lines_of[label] = reference
+    steps = np.array(sorted(at_steps))
+    for policy, seeds in (baselines or {}).items():  # one value, "logged" at every step of the table
+        lines_of[f"{policy} actions"] = {seed: (steps, np.full(len(steps), v)) for seed, v in seeds.items()}
     what = f"mean over ({'T - ' + str(window) if window else 'T'}, T]" if window else "the value logged at T"
     header = ["curve", "seed", *(str(t) for t in at_steps)]
     out = [
@@ -263,8 +316,10 @@ def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1)
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
     ]
+    tables = {}
     for name, seeds in lines_of.items():
         table = {seed: [window_mean(st, v, t, window) for t in at_steps] for seed, (st, v) in sorted(seeds.items())}
+        tables[name] = table
         for seed, row in table.items():
             out.append(f"| {name} | {seed} | " + " | ".join("-" if x is None else f"{x:.{decimals}f}" for x in row) + " |")
         cells = []
@@ -273,6 +328,32 @@ def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1)
             d = decimals
             cells.append(f"{np.mean(got):.{d}f} ({min(got):.{d}f}-{max(got):.{d}f})" if got else "-")
         out.append(f"| {name} | mean of {len(table)} | " + " | ".join(cells) + " |")
+    rows = []
+    for a, b in compare:
+        for task in sorted({task for task, _ in curves}):
+            if f"{task} / {a}" not in tables or f"{task} / {b}" not in tables:
+                continue
+            cells = []
+            for i in range(len(at_steps)):
+                got = [[row[i] for row in tables[f"{task} / {algo}"].values() if row[i] is not None] for algo in (a, b)]
+                if min(len(g) for g in got) < 2:
+                    cells.append("-")
+                    continue
+                diff, low, high = welch_interval(*got)
+                cells.append(
+                    f"{diff:+.{decimals}f} ({low:+.{decimals}f} to {high:+.{decimals}f}), n={len(got[0])}/{len(got[1])}"
+                )
+            rows.append(f"| {task} | {a} - {b} | " + " | ".join(cells) + " |")
+    if rows:
+        header = ["task", "difference of means", *(str(t) for t in at_steps)]
+        out += [
+            "",
+            "Difference of the means over seeds, with Welch's 95% interval (each side needs two seeds; n: seeds).",
+            "",
+            "| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header),
+            *rows,
+        ]
     return "\n".join(out) + "\n"
 
 
@@ -525,6 +606,10 @@ def main(args):
         raise SystemExit(f"plot.py: nothing to plot for {args.key!r}")
 
     hlines = parse_hlines(args.hline)
+    compare = parse_compare(args.compare)
+    baselines = load_baselines(args.baselines, args.key) if args.baselines else None
+    for policy, seeds in (baselines or {}).items():
+        hlines.append((f"{policy} actions ({len(seeds)} seeds)", float(np.mean(list(seeds.values())))))
     out = args.out or os.path.join(args.runs_dir, "rewards")
     reference = load_reference(args.reference, args.reference_columns) if args.reference else None
     plt.close(
@@ -542,7 +627,17 @@ def main(args):
         )
     )
     if args.at_steps:
-        table = at_steps_table(curves, runs, reference, args.at_steps, args.window, args.reference_label, args.decimals)
+        table = at_steps_table(
+            curves,
+            runs,
+            reference,
+            args.at_steps,
+            args.window,
+            args.reference_label,
+            args.decimals,
+            baselines,
+            compare,
+        )
         atomic_write(f"{out}_at_steps.md", table)
         print(table)
     rows = summary_table(curves)

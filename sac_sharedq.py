@@ -601,6 +601,11 @@ def main(args: Args) -> str:
     checkpoint = None
     if args.resume is not None:
         checkpoint = load_checkpoint(args.resume, args.env)
+        if checkpoint.get("policy_only"):
+            raise ValueError(
+                f"--resume {args.resume}: a policy-only export (evaluate.py --export) holds no critic, optimizer or "
+                "buffer; resume from a training checkpoint"
+            )
         changed = {
             k: (v, getattr(args, k))
             for k, v in checkpoint["args"].items()

@@ -256,3 +256,46 @@ def test_evaluating_a_project_tasks_checkpoint_reproduces_its_runs_last_logged_r
         env = evaluate.make_env(TASK, max_episode_steps=20)  # the run's --max-episode-steps
         traces = evaluate.play(module, checkpoint, env, evaluate.Args((), episodes=2))
         assert step == 60 and np.mean([t["return"] for t in traces]) == pytest.approx(logged, rel=1e-6, abs=1e-6)
+
+
+@pytest.mark.parametrize("script", ["sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac"])
+def test_an_exported_agent_plays_its_runs_logged_return_and_holds_only_the_policy(tmp_path, script):
+    module = importlib.import_module(script)
+    run_dir = module.main(toy_args(module, tmp_path, eval_frequency=300, eval_episodes=3, save_model=True))
+    [(step, logged)] = scalars(run_dir)["eval/episodic_return"]
+    path = os.path.join(run_dir, "checkpoints", f"step_{step}.pt")
+    [exported] = run(tmp_path, [path], export=str(tmp_path / "agents"))["export"]
+    assert os.path.basename(exported) == f"{script}_seed1_step300.pt"
+    agent = torch.load(exported, weights_only=True)
+    assert agent["policy_only"] and not {"qf1", "qf1_target", "q_optimizer", "rng", "buffer"} & set(agent)
+    assert os.path.getsize(exported) < os.path.getsize(path)
+    env = evaluate.make_env("cooperative-bar")
+    traces = evaluate.play(*evaluate.load(exported), env, evaluate.Args(episodes=3))
+    assert np.mean([t["return"] for t in traces]) == pytest.approx(logged, rel=1e-6, abs=1e-6)
+    with pytest.raises(ValueError, match="policy-only export"):
+        module.main(toy_args(module, tmp_path, resume=exported, total_timesteps=600, eval_frequency=300, eval_episodes=3))
+
+
+def test_baselines_play_the_runs_evaluation_episodes_with_random_and_zero_actions(tmp_path, monkeypatch):
+    traces = recorded_episodes(monkeypatch)
+    rows = run(tmp_path, [], env=TASK, baselines=("random", "zero"), baseline_seeds=(1, 2), episodes=2)["baselines"]
+    assert [(r["policy"], r["seed"]) for r in rows] == [("random", 1), ("random", 2), ("zero", 1), ("zero", 2)]
+    assert all(r["episodes"] == 2 and 0.0 <= r["success_rate"] <= 1.0 for r in rows)
+    assert min(r["max_pot_height"] for r in rows[:2]) > max(r["max_pot_height"] for r in rows[2:])  # random moves it
+    # episode k of seed s starts as the training evaluation's episode k of a run with seed s
+    first = evaluate.make_env(TASK).reset(seed=sac_single.episode_seed(2, evaluate.EVAL_STREAM, 1))[0]
+    np.testing.assert_array_equal(traces[3]["obs"][0], first)
+    random_actions, zero_actions = np.array(traces[0]["action"]), np.array(traces[4]["action"])
+    assert np.all(zero_actions == 0) and random_actions.std() > 0.5  # uniform on [-1, 1]: std 0.577
+    assert not np.allclose(traces[0]["action"], traces[1]["action"])  # every episode draws its own actions
+    run(tmp_path, [], env=TASK, baselines=("random",), baseline_seeds=(1, 2), episodes=2)
+    np.testing.assert_array_equal(traces[8]["action"], traces[0]["action"])  # seeded: the same draws again
+    with open(tmp_path / "out" / "baselines.csv") as f:
+        assert [row["policy"] for row in csv.DictReader(f)] == ["random", "random"]
+
+
+def test_baselines_without_a_checkpoint_need_a_task(tmp_path):
+    with pytest.raises(ValueError, match=r"needs --env, one of .*dual-arm-lift.*; got None"):
+        run(tmp_path, [], baselines=("zero",))
+    with pytest.raises(ValueError, match="give at least one checkpoint"):
+        run(tmp_path, [], sweep=True)

@@ -10,6 +10,7 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
+from scipy import stats
 from torch.utils.tensorboard import SummaryWriter
 
 import plot
@@ -347,3 +348,49 @@ def test_atomic_write_keeps_the_old_file_and_leaves_no_temporary_one_when_the_wr
     assert read(path) == "old\n" and os.listdir(tmp_path) == ["table.md"]
     plot.atomic_write(path, b"new\n")
     assert read(path) == "new\n" and oct(os.stat(path).st_mode & 0o777) == "0o644"
+
+
+def test_welch_interval_matches_numbers_worked_out_by_hand_and_scipys_test():
+    # a = [1, 3], b = [4, 6]: means 2 and 5, variances 2 and 2, so se^2 = 2/2 + 2/2 = 2 and
+    # df = 2^2 / (1^2/1 + 1^2/1) = 2; t(0.975, 2) = 4.302653, so -3 +- 4.302653 * sqrt(2) = -3 +- 6.084870
+    diff, low, high = plot.welch_interval([1.0, 3.0], [4.0, 6.0])
+    assert diff == -3.0 and low == pytest.approx(-9.084870, abs=1e-6) and high == pytest.approx(3.084870, abs=1e-6)
+    a, b = [386.0, 355.9, 392.5, 401.2], [380.1, 362.7, 371.0]
+    expected = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert plot.welch_interval(a, b)[1:] == pytest.approx((expected.low, expected.high), rel=1e-9)
+    assert plot.welch_interval([2.0, 2.0], [1.0, 1.0]) == (1.0, 1.0, 1.0)  # no spread: the interval is the point
+
+
+def test_at_steps_table_adds_baseline_rows_and_the_welch_interval_of_a_comparison(tmp_path):
+    runs = tmp_path / "task"
+    runs.mkdir()
+    for algo, seed, values in (("clas_sac", 1, (1.0, 3.0)), ("clas_sac", 2, (3.0, 3.0)), ("sac_single", 1, (4.0, 4.0))):
+        (runs / f"{algo}_seed{seed}.csv").write_text(
+            "step,episodic_return,success_rate\n" + "".join(f"{s},{v},0\n" for s, v in zip((10, 20), values))
+        )
+    (runs / "sac_single_seed2.csv").write_text("step,episodic_return,success_rate\n10,6,1\n20,6,1\n")
+    baselines = tmp_path / "baselines.csv"
+    baselines.write_text("policy,seed,episodes,mean_return,std_return,success_rate\nrandom,1,5,0.5,0,0\nrandom,2,5,1.5,0,0\n")
+    plot.main(
+        plot.Args(
+            str(tmp_path / "task"),
+            at_steps=(10, 20),
+            baselines=str(baselines),
+            compare=("clas_sac:sac_single", "sac_single:laser_sac"),
+            out=str(tmp_path / "r"),
+        )
+    )
+    table = read(tmp_path / "r_at_steps.md")
+    assert (
+        "| random actions | 1 | 0.5 | 0.5 |" in table
+        and "| random actions | mean of 2 | 1.0 (0.5-1.5) | 1.0 (0.5-1.5) |" in table
+    )
+    # at 10: clas [1, 3], single [4, 6], the hand-worked case above; at 20: clas [3, 3], single [4, 6]
+    assert "| task | clas_sac - sac_single | -3.0 (-9.1 to +3.1), n=2/2 |" in table
+    _, low, high = plot.welch_interval([3.0, 3.0], [4.0, 6.0])
+    assert f"-2.0 ({low:+.1f} to {high:+.1f}), n=2/2 |" in table
+    assert "laser_sac" not in table  # a pair with a missing side is left out
+    with pytest.raises(SystemExit, match="bad --compare 'clas_sac'"):
+        plot.parse_compare(["clas_sac"])
+    with pytest.raises(SystemExit, match="--baselines holds"):
+        plot.load_baselines(str(baselines), "charts/episodic_return")
