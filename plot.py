@@ -513,10 +513,12 @@ def plot(
     per_seed=False,
     max_step=None,
     hlines=(),
+    smooth=1,
 ):
     """Draw one panel per task (side by side), one line per algorithm; write `{out}.png` and `{out}.pdf`.
     `reference`: {seed: (steps, values)}, drawn as its mean over seeds with a min-max band.
-    `hlines`: [(label, value)], horizontal lines in every panel.
+    `hlines`: [(label, value)], horizontal lines in every panel. `smooth`: the trailing mean the curves went through
+    (for the title). A rate's band (a key ending in success_rate) is clipped to [0, 1]; legends sit below the panels.
 
     Returns the figure (still open, for inspection; close it with plt.close).
     """
@@ -537,6 +539,8 @@ def plot(
                 low, high = mean - curve.std, mean + curve.std
             else:
                 low, high = curve.values.min(axis=0), curve.values.max(axis=0)
+            if key.endswith("success_rate"):  # mean +- std of rates can leave [0, 1]; the rates cannot
+                low, high = np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
             n = len(curve.seeds)
             ax.plot(curve.steps, mean, color=colors[algo], label=f"{algo} ({n} seed{'s' if n > 1 else ''})")
             ax.fill_between(curve.steps, low, high, color=colors[algo], alpha=0.2, linewidth=0)
@@ -564,14 +568,26 @@ def plot(
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 250k, 1M: full step counts collide
         ax.xaxis.set_major_locator(MaxNLocator(5))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
+        # below the axes, out of the layout (which would shrink the panel to fit it); savefig's tight box keeps it
+        ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.22)).set_in_layout(False)
     axes[0][0].set_ylabel(key)
     band = f"±1 std (ddof={DDOF})" if spread == "std" else "min to max"
-    fig.suptitle(f"{key}: mean over seeds, band {band}", fontsize="medium")
+    if all(len(curve.seeds) == 1 for curve in curves.values()):
+        title = f"{key}: one run per line"
+    else:
+        title = f"{key}: mean over seeds, band {band}"
+    if smooth > 1:
+        title += f"; each run a trailing mean over {smooth} logged points"
+    suptitle = fig.suptitle(title, fontsize="medium")
     fig.tight_layout()
     for suffix in ("png", "pdf"):
         # bbox "tight": a long key's title wider than one panel is kept, not cut at the figure's edge
-        atomic_write(f"{out}.{suffix}", lambda f, fmt=suffix: fig.savefig(f, format=fmt, dpi=150, bbox_inches="tight"))
+        # the tight box holds the axes and these: the legends are out of the layout, so out of it unless named
+        extra = [suptitle, *(ax.get_legend() for ax in fig.axes)]
+        atomic_write(
+            f"{out}.{suffix}",
+            lambda f, fmt=suffix: fig.savefig(f, format=fmt, dpi=150, bbox_inches="tight", bbox_extra_artists=extra),
+        )
     return fig
 
 
@@ -624,6 +640,7 @@ def main(args):
             args.per_seed,
             args.max_step,
             hlines,
+            args.smooth,
         )
     )
     if args.at_steps:

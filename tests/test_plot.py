@@ -394,3 +394,25 @@ def test_at_steps_table_adds_baseline_rows_and_the_welch_interval_of_a_compariso
         plot.parse_compare(["clas_sac"])
     with pytest.raises(SystemExit, match="--baselines holds"):
         plot.load_baselines(str(baselines), "charts/episodic_return")
+
+
+def test_a_success_band_stays_in_0_1_the_legend_sits_below_and_the_title_says_one_run(tmp_path):
+    for seed, values in ((1, (0.0, 0.0, 1.0)), (2, (1.0, 0.0, 1.0))):
+        write_run(str(tmp_path), f"peg__clas_sac__{seed}__1", {"eval/success_rate": list(zip((0, 10, 20), values))})
+    write_run(str(tmp_path), "peg__sac_single__1__1", {"eval/success_rate": [(0, 0.2), (10, 0.4), (20, 0.6)]})
+    runs, _ = plot.load_runs(str(tmp_path), "eval/success_rate")
+    curves, _ = plot.aggregate(runs)
+    fig = plot.plot(curves, "eval/success_rate", str(tmp_path / "fig"), smooth=3)
+    try:
+        band = fig.axes[0].collections[0].get_paths()[0].vertices  # clas_sac: mean 0.5 +- 0.5 at 0, 1 +- 0 at 20
+        assert band[:, 1].min() == 0.0 and band[:, 1].max() == 1.0
+        assert fig.axes[0].get_legend().get_bbox_to_anchor().y1 < fig.axes[0].get_window_extent().y0
+        assert "mean over seeds" in fig._suptitle.get_text() and "trailing mean over 3" in fig._suptitle.get_text()
+    finally:
+        plt.close(fig)
+    single = {key: curve for key, curve in curves.items() if key[1] == "sac_single"}
+    fig = plot.plot(single, "eval/success_rate", str(tmp_path / "one"))
+    try:
+        assert fig._suptitle.get_text() == "eval/success_rate: one run per line"
+    finally:
+        plt.close(fig)
