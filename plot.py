@@ -80,6 +80,9 @@ class Args:
     baselines: str | None = None
     """a CSV of untrained policies (`evaluate.py --baselines`: policy, seed, mean_return, success_rate): a line per
     policy in every panel (mean over its seeds) and its rows in the --at-steps table, the same at every step"""
+    seeds: tuple[str, ...] = ()
+    """keep only these seeds of an algorithm, each ALGO=S,S,... (e.g. clas_sac=3,4,5,6,7: the seeds run after its
+    settings were chosen on seeds 1 and 2); the other algorithms keep all theirs"""
     compare: tuple[str, ...] = ()
     """pairs A:B of algorithms, e.g. clas_sac:sac_single: the --at-steps table adds, per task and step, A's mean minus
     B's with Welch's 95% interval over the seeds' window means"""
@@ -284,6 +287,20 @@ def welch_interval(a, b, confidence=0.95):
     df = (var_a + var_b) ** 2 / (var_a**2 / (len(a) - 1) + var_b**2 / (len(b) - 1))
     half = stats.t.ppf(0.5 + confidence / 2, df) * se
     return float(diff), float(diff - half), float(diff + half)
+
+
+def parse_seeds(texts):
+    """{algo: {seed, ...}} from ALGO=S,S,... strings; SystemExit naming a bad one."""
+    kept = {}
+    for text in texts:
+        algo, sep, seeds = text.partition("=")
+        try:
+            kept[algo] = {int(seed) for seed in seeds.split(",")}
+        except ValueError:
+            kept[algo] = None
+        if not sep or not algo or kept[algo] is None:
+            raise SystemExit(f"plot.py: bad --seeds {text!r}: expected ALGO=S,S,..., e.g. clas_sac=3,4,5")
+    return kept
 
 
 def parse_compare(texts):
@@ -607,6 +624,8 @@ def main(args):
     runs, skipped = (csv_runs, []) if csv_runs else load_runs(args.runs_dir, args.key, args.include_incomplete)
     for message in skipped:
         print(f"skipped {message}")
+    kept = parse_seeds(args.seeds)
+    runs = [run for run in runs if run.algo not in kept or run.seed in kept[run.algo]]
     if not runs:
         raise SystemExit(f"plot.py: no usable run directories in {args.runs_dir!r}")
     if all(run.steps is None for run in runs):

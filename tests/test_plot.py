@@ -390,6 +390,14 @@ def test_at_steps_table_adds_baseline_rows_and_the_welch_interval_of_a_compariso
     _, low, high = plot.welch_interval([3.0, 3.0], [4.0, 6.0])
     assert f"-2.0 ({low:+.1f} to {high:+.1f}), n=2/2 |" in table
     assert "laser_sac" not in table  # a pair with a missing side is left out
+    plot.main(
+        plot.Args(str(runs), at_steps=(10,), seeds=("clas_sac=2",), compare=("clas_sac:sac_single",), out=str(tmp_path / "s"))
+    )
+    table = read(tmp_path / "s_at_steps.md")  # clas_sac's seed 2 alone: one seed, no interval
+    assert "| task / clas_sac | 1 |" not in table and "| task / clas_sac | mean of 1 | 3.0" in table
+    assert "| task / sac_single | mean of 2 |" in table and "| task | clas_sac - sac_single | - |" in table
+    with pytest.raises(SystemExit, match="bad --seeds 'clas_sac=a'"):
+        plot.parse_seeds(["clas_sac=a"])
     with pytest.raises(SystemExit, match="bad --compare 'clas_sac'"):
         plot.parse_compare(["clas_sac"])
     with pytest.raises(SystemExit, match="--baselines holds"):
