@@ -44,7 +44,8 @@ class Args:
     env: str | None = None
     """the task the checkpoints must be for (None: the one they name)"""
     sweep: bool = False
-    """the disturbance sweep: success rate and mean episode reward per force range and checkpoint (sweep.csv, sweep.md)"""
+    """the disturbance sweep: success rate and mean episode reward per force range and checkpoint (sweep.csv, sweep.md,
+    sweep.png: the paper's two panels)"""
     force_ranges: tuple[str, ...] = ()
     """force ranges for --sweep as LO,HI in N, "none" for no force (default: none and the paper's seven)"""
     mask: bool = False
@@ -222,7 +223,28 @@ def sweep(loaded, labels, env_id, args, progress):
     lines.append(f"\nsuccess rate over {args.episodes} episodes (mean episode reward)")
     columns = ["checkpoint", "force_range", "success_rate", "mean_return", "std_return"]
     write_table(os.path.join(args.out, "sweep"), rows, columns, markdown="\n".join(lines) + "\n")
+    sweep_figure(rows, labels, args.episodes, os.path.join(args.out, "sweep.png"))
     return rows
+
+
+def sweep_figure(rows, labels, episodes, path):
+    """The paper's robustness figure: success rate and mean episode reward per force range, a bar per checkpoint."""
+    ranges = list(dict.fromkeys(row["force_range"] for row in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), layout="constrained")
+    width = 0.8 / len(labels)
+    for k, label in enumerate(labels):
+        mine = {row["force_range"]: row for row in rows if row["checkpoint"] == label}
+        x = np.arange(len(ranges)) + (k - (len(labels) - 1) / 2) * width
+        for ax, key in zip(axes, ("success_rate", "mean_return")):
+            ax.bar(x, [mine[r][key] for r in ranges], width, label=label, color=f"C{k}")
+    for ax, name in zip(axes, ("success rate", "mean episode reward")):
+        ax.set_xticks(np.arange(len(ranges)), ranges, rotation=30, fontsize=7)
+        ax.set_xlabel("force on the pot, steps 10-100 (N)")
+        ax.set_ylabel(f"{name} ({episodes} episodes)")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylim(0, 1)
+    axes[1].legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    save_figure(fig, path)
 
 
 def baseline_policy(name, action_space, rng):

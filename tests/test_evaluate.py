@@ -6,6 +6,7 @@ import importlib
 import os
 
 import cv2
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 import torch
@@ -56,6 +57,8 @@ def test_sweep_writes_one_row_per_range_and_checkpoint(tmp_path, checkpoints):
     table = (tmp_path / "out" / "sweep.md").read_text()
     assert "| force range (N) | sac_single | clas_sac |" in table and "| [300, 350] |" in table
     assert not list((tmp_path / "out").glob("*.tmp"))  # written atomically
+    figure = plt.imread(tmp_path / "out" / "sweep.png")
+    assert figure.shape[1] > 2 * figure.shape[0]  # two panels side by side
 
 
 def test_default_sweep_is_the_papers_eight_ranges():
