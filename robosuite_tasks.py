@@ -23,6 +23,7 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.objects import PotWithHandlesObject
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils import transform_utils as T
+from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 from robosuite.utils.mjcf_utils import add_to_dict, array_to_string, find_elements, get_size, new_element
 from robosuite.utils.placement_samplers import UniformRandomSampler
 
@@ -412,6 +413,87 @@ class _LeanJointVelocity:
         data.ctrl[self.ctrl] = clipped
 
 
+class _LeanOperationalSpace:
+    """robosuite's OSC_POSE (`OperationalSpaceController`, default config) for one arm, without `robot.control`.
+
+    robosuite's default OSC_POSE: a delta pose goal in the arm's base frame, set once per control
+    step at the first substep from the pose reached then ("achieved" mode), kp 150, critically
+    damped; per substep, a position and orientation error towards that goal, decoupled through
+    the task-space inertias, plus robosuite's nullspace posture term towards the joints set at
+    reset and `qfrc_bias`, clipped to the actuator range; no interpolation, no limits. This class
+    computes those torques from the same MuJoCo quantities with the same operations in the same
+    order and robosuite's own numba helpers (`opspace_matrices`, `nullspace_torques`,
+    `orientation_error`), on arrays of the same memory layout (which selects the BLAS call), so
+    they equal robosuite's bit for bit (tests/test_lean_osc.py). It skips the composite
+    controller's bookkeeping, the four Jacobian calls and index copies of `update()`, the
+    proprioceptive buffers `robot.control` fills at a policy step, and the recomputed base
+    pose: the base is welded to the world (asserted), so its pose is constant and its velocity
+    zero. The posture target is read from robosuite's controller at every reset (the IK
+    attachment sets it; a hard reset rebuilds the robot).
+    """
+
+    def __init__(self, robot, action_slice, sim):
+        c = robot.composite_controller.part_controllers["right"]
+        default = (c.input_type, c.input_ref_frame, c.impedance_mode, c._goal_update_mode, c.use_ori, c.uncoupling)
+        assert default == ("delta", "base", "fixed", "achieved", True, True), default
+        assert c.interpolator_pos is c.interpolator_ori is c.position_limits is c.orientation_limits is None
+        assert c.lite_physics  # no sim.forward() inside the controller, as in robosuite's lite_physics step
+        model = sim.model
+        self.site = model.site_name2id(c.ref_name)
+        self.base = model.site_name2id(f"{c.naming_prefix}{c.part_name}_center")
+        assert model._model.body_weldid[model.site_bodyid[self.base]] == 0, "a moving base needs its pose per substep"
+        assert list(c.qpos_index) == list(range(c.qpos_index[0], c.qpos_index[0] + c.joint_dim))
+        assert list(c.qvel_index) == list(range(c.qvel_index[0], c.qvel_index[0] + c.joint_dim))
+        self.qpos = slice(c.qpos_index[0], c.qpos_index[0] + c.joint_dim)
+        self.dofs = slice(c.qvel_index[0], c.qvel_index[0] + c.joint_dim)
+        self.action = action_slice
+        self.ctrl = np.array(robot._ref_actuators_indexes_dict["right"])
+        self.low, self.high = model.actuator_ctrlrange[self.ctrl].T.copy()  # robot.control's clip
+        self.kp_pos, self.kp_ori, self.kd_pos, self.kd_ori = c.kp[:3], c.kp[3:], c.kd[:3], c.kd[3:]
+        self.in_low, self.in_high = c.input_min, c.input_max
+        self.scale = abs(c.output_max - c.output_min) / abs(c.input_max - c.input_min)  # Controller.scale_action
+        self.in_mid, self.out_mid = (c.input_max + c.input_min) / 2.0, (c.output_max + c.output_min) / 2.0
+        nv = model._model.nv
+        self.jacp, self.jacr, self.full_mass = np.zeros((3, nv)), np.zeros((3, nv)), np.zeros((nv, nv))
+        self.jac = np.zeros((6, c.joint_dim))  # robosuite's J_full (C order); its rows are J_pos and J_ori
+
+    def reset(self, robot):
+        self.initial_joint = robot.composite_controller.part_controllers["right"].initial_joint
+
+    def set_goal(self, data, action):
+        """The goal pose in the world frame: robosuite's compute_goal_pos/compute_goal_ori, then run_controller's
+        base-to-world step (constant within the control step on a fixed base)."""
+        u = np.clip(action[self.action], self.in_low, self.in_high)
+        delta = (u - self.in_mid) * self.scale + self.out_mid
+        origin_pos, origin_ori = np.array(data.site_xpos[self.base]), np.array(data.site_xmat[self.base].reshape(3, 3))
+        origin_inv = T.pose_inv(T.make_pose(origin_pos, origin_ori))
+        ref = np.eye(4)
+        ref[:3, 3] = data.site_xpos[self.site]
+        goal_pos = T.pose_in_A_to_pose_in_B(ref, origin_inv)[:3, 3] + delta[0:3]  # world_to_origin_frame
+        ref_pose = T.make_pose(data.site_xpos[self.site], data.site_xmat[self.site].reshape(3, 3))
+        ref_in_base = T.pose_in_A_to_pose_in_B(ref_pose, origin_inv)  # goal_origin_to_eef_pose
+        goal_ori = np.dot(T.quat2mat(T.axisangle2quat(delta[3:6])), ref_in_base[:3, :3])
+        self.goal_pos, self.goal_ori = origin_pos + np.dot(origin_ori, goal_pos), np.dot(origin_ori, goal_ori)
+
+    def apply(self, model, data):
+        """Writes the arm's torques into `data.ctrl`; call between mj_step1 and mj_step2."""
+        mujoco.mj_jacSite(model, data, self.jacp, self.jacr, self.site)
+        pos_vel, ori_vel = np.dot(self.jacp, data.qvel), np.dot(self.jacr, data.qvel)  # get_site_xvelp/xvelr
+        self.jac[:3], self.jac[3:] = self.jacp[:, self.dofs], self.jacr[:, self.dofs]
+        mujoco.mj_fullM(model, self.full_mass, data.qM)
+        mass = np.array(self.full_mass[self.dofs, self.dofs], order="F")  # the layout of robosuite's fancy index
+        # F = kp e_pos - kd v, Tau = kp e_ori - kd w (the base's velocity is zero)
+        force = np.multiply(self.goal_pos - data.site_xpos[self.site], self.kp_pos) + np.multiply(-pos_vel, self.kd_pos)
+        ori_error = orientation_error(self.goal_ori, data.site_xmat[self.site].reshape(3, 3))
+        torque = np.multiply(ori_error, self.kp_ori) + np.multiply(-ori_vel, self.kd_ori)
+        _, lambda_pos, lambda_ori, nullspace = opspace_matrices(mass, self.jac, self.jac[:3], self.jac[3:])
+        wrench = np.concatenate([np.dot(lambda_pos, force), np.dot(lambda_ori, torque)])
+        # Gamma = J^T Lambda F + bias + N^T M (kp (q0 - q) - kv qdot)
+        torques = np.dot(self.jac.T, wrench) + data.qfrc_bias[self.dofs]
+        torques += nullspace_torques(mass, nullspace, self.initial_joint, data.qpos[self.qpos], data.qvel[self.dofs])
+        data.ctrl[self.ctrl] = np.minimum(np.maximum(torques, self.low), self.high)
+
+
 class RobosuiteTask(gym.Env):
     """One task of TASK_IDS as a gymnasium env (make it with `gymnasium.make(task_id, **options)`).
 
@@ -420,9 +502,9 @@ class RobosuiteTask(gym.Env):
     component is drawn uniformly from [lo, hi] with a random sign and held at the pot's centre of
     mass through all physics substeps of that step. `robots` replaces the robot models (same
     count). `lean=False` steps through robosuite's own `env.step` (controllers, observables);
-    the default lean step runs the joint-velocity law itself (`_LeanJointVelocity`, same
-    trajectories, faster: docs/speed.md) and leaves other controllers (the Sawyer's OSC) to
-    robosuite. `hard_reset=True` recompiles the model at every reset, as robosuite does by default
+    the default lean step runs the controllers' laws itself (`_LeanJointVelocity`, and
+    `_LeanOperationalSpace` for the Sawyer's OSC_POSE; same trajectories, faster: docs/speed.md).
+    `hard_reset=True` recompiles the model at every reset, as robosuite does by default
     (0.7-1.4 s); the default soft reset restores the compiled model's initial state and then
     samples the same initial-state distribution. `render_mode="rgb_array"` renders offscreen.
     `substeps` is the number of physics substeps per control step.
@@ -497,8 +579,9 @@ class RobosuiteTask(gym.Env):
         jv = [c == "JOINT_VELOCITY" for c in controllers]
         robots_acts = list(zip(self.sim_env.robots, [a.act for a in agents]))
         self._law = _LeanJointVelocity(*zip(*[ra for ra, j in zip(robots_acts, jv) if j])) if any(jv) else None
-        self._other_robots = [ra for ra, j in zip(robots_acts, jv) if not j]
         self._jv_agents = [i for i, j in enumerate(jv) if j]
+        assert all(j or c == "OSC_POSE" for j, c in zip(jv, controllers)), controllers
+        self._osc = {i: _LeanOperationalSpace(*robots_acts[i], self.sim_env.sim) for i, j in enumerate(jv) if not j}
 
     @property
     def substeps(self) -> int:
@@ -525,6 +608,8 @@ class RobosuiteTask(gym.Env):
         self.sim_env.reset()
         if self._law is not None:
             self._law.reset()
+        for i, osc in self._osc.items():
+            osc.reset(self.sim_env.robots[i])  # a hard reset rebuilds the robots
         self._t = 0
         self.sim_env.reward()  # fills reward_terms for the initial state
         return self._observe(), dict(self.sim_env.reward_terms)
@@ -559,8 +644,10 @@ class RobosuiteTask(gym.Env):
             mujoco.mj_step1(model, data)
             if self._law is not None:
                 self._law.apply(data)
-            for robot, act in self._other_robots:
-                robot.control(action[act], policy_step=substep == 0)
+            for osc in self._osc.values():
+                if substep == 0:  # robosuite's policy step: the goal from the pose reached now
+                    osc.set_goal(data, action)
+                osc.apply(model, data)
             mujoco.mj_step2(model, data)
         env.timestep += 1
         env.cur_time += env.control_timestep
