@@ -469,6 +469,19 @@ def format_markdown(rows, key):
     return "\n".join(lines) + "\n"
 
 
+def runs_table(runs):
+    """Markdown: each run's best evaluation (the first step it peaks) beside its last, the runs in line order."""
+    lines = ["| task | algorithm | seed | best | at step | final | at step |", "|---|---|---|---|---|---|---|"]
+    for run in sorted((r for r in runs if r.steps is not None and len(r.steps)), key=lambda r: (r.task, r.algo, r.seed)):
+        order = np.argsort(run.steps, kind="stable")
+        steps, values = run.steps[order], run.values[order]
+        best = int(np.argmax(values))
+        lines.append(
+            f"| {run.task} | {run.algo} | {run.seed} | {values[best]:.4g} | {steps[best]} | {values[-1]:.4g} | {steps[-1]} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def format_csv(rows):
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["task"], lineterminator="\n")
@@ -677,7 +690,7 @@ def main(args):
         atomic_write(f"{out}_at_steps.md", table)
         print(table)
     rows = summary_table(curves)
-    markdown = format_markdown(rows, args.key)
+    markdown = format_markdown(rows, args.key) + "\nEach run's best and last value\n\n" + runs_table(runs)
     atomic_write(f"{out}_summary.md", markdown)
     atomic_write(f"{out}_summary.csv", format_csv(rows))
     print(markdown)

@@ -424,3 +424,12 @@ def test_a_success_band_stays_in_0_1_the_legend_sits_below_and_the_title_says_on
         assert fig._suptitle.get_text() == "eval/success_rate: one run per line"
     finally:
         plt.close(fig)
+
+
+def test_each_runs_best_and_last_value_are_listed_beside_each_other(tmp_path):
+    write_run(str(tmp_path), "peg__sac_single__1__1", {"eval/episodic_return": [(10, 5.0), (20, 9.0), (30, 2.0)]})
+    write_run(str(tmp_path), "peg__sac_single__2__1", {"eval/episodic_return": [(10, 1.0), (20, 1.0), (30, 3.0)]})
+    plot.main(plot.Args(str(tmp_path)))
+    summary = read(tmp_path / "rewards_summary.md")
+    assert "| peg | sac_single | 1 | 9 | 20 | 2 | 30 |" in summary
+    assert "| peg | sac_single | 2 | 3 | 30 | 3 | 30 |" in summary
