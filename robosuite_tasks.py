@@ -423,8 +423,8 @@ class _LeanOperationalSpace:
     reset and `qfrc_bias`, clipped to the actuator range; no interpolation, no limits. This class
     computes those torques from the same MuJoCo quantities with the same operations in the same
     order and robosuite's own numba helpers (`opspace_matrices`, `nullspace_torques`,
-    `orientation_error`), on arrays of the same memory layout (which selects the BLAS call), so
-    they equal robosuite's bit for bit (tests/test_lean_osc.py). It skips the composite
+    `orientation_error`), on arrays of the same memory layout (a Jacobian in the other order changed
+    the last bits), so they equal robosuite's bit for bit (tests/test_lean_osc.py). It skips the composite
     controller's bookkeeping, the four Jacobian calls and index copies of `update()`, the
     proprioceptive buffers `robot.control` fills at a policy step, and the recomputed base
     pose: the base is welded to the world (asserted), so its pose is constant and its velocity
@@ -447,7 +447,9 @@ class _LeanOperationalSpace:
         self.qpos = slice(c.qpos_index[0], c.qpos_index[0] + c.joint_dim)
         self.dofs = slice(c.qvel_index[0], c.qvel_index[0] + c.joint_dim)
         self.action = action_slice
-        self.ctrl = np.array(robot._ref_actuators_indexes_dict["right"])
+        actuators = list(robot._ref_actuators_indexes_dict["right"])
+        assert actuators == list(range(actuators[0], actuators[0] + c.joint_dim))
+        self.ctrl = slice(actuators[0], actuators[0] + c.joint_dim)
         self.low, self.high = model.actuator_ctrlrange[self.ctrl].T.copy()  # robot.control's clip
         self.kp_pos, self.kp_ori, self.kd_pos, self.kd_ori = c.kp[:3], c.kp[3:], c.kd[:3], c.kd[3:]
         self.in_low, self.in_high = c.input_min, c.input_max
@@ -456,6 +458,7 @@ class _LeanOperationalSpace:
         nv = model._model.nv
         self.jacp, self.jacr, self.full_mass = np.zeros((3, nv)), np.zeros((3, nv)), np.zeros((nv, nv))
         self.jac = np.zeros((6, c.joint_dim))  # robosuite's J_full (C order); its rows are J_pos and J_ori
+        self.wrench = np.zeros(6)
 
     def reset(self, robot):
         self.initial_joint = robot.composite_controller.part_controllers["right"].initial_joint
@@ -482,16 +485,17 @@ class _LeanOperationalSpace:
         self.jac[:3], self.jac[3:] = self.jacp[:, self.dofs], self.jacr[:, self.dofs]
         mujoco.mj_fullM(model, self.full_mass, data.qM)
         mass = np.array(self.full_mass[self.dofs, self.dofs], order="F")  # the layout of robosuite's fancy index
-        # F = kp e_pos - kd v, Tau = kp e_ori - kd w (the base's velocity is zero)
-        force = np.multiply(self.goal_pos - data.site_xpos[self.site], self.kp_pos) + np.multiply(-pos_vel, self.kd_pos)
+        # F = kp e_pos - kd v, Tau = kp e_ori - kd w (the base's velocity is zero; a - b*k is a + (-b)*k bit for bit)
+        force = np.multiply(self.goal_pos - data.site_xpos[self.site], self.kp_pos) - np.multiply(pos_vel, self.kd_pos)
         ori_error = orientation_error(self.goal_ori, data.site_xmat[self.site].reshape(3, 3))
-        torque = np.multiply(ori_error, self.kp_ori) + np.multiply(-ori_vel, self.kd_ori)
+        torque = np.multiply(ori_error, self.kp_ori) - np.multiply(ori_vel, self.kd_ori)
         _, lambda_pos, lambda_ori, nullspace = opspace_matrices(mass, self.jac, self.jac[:3], self.jac[3:])
-        wrench = np.concatenate([np.dot(lambda_pos, force), np.dot(lambda_ori, torque)])
+        np.dot(lambda_pos, force, out=self.wrench[:3])  # decoupled: Lambda_pos F, Lambda_ori Tau
+        np.dot(lambda_ori, torque, out=self.wrench[3:])
         # Gamma = J^T Lambda F + bias + N^T M (kp (q0 - q) - kv qdot)
-        torques = np.dot(self.jac.T, wrench) + data.qfrc_bias[self.dofs]
+        torques = np.dot(self.jac.T, self.wrench) + data.qfrc_bias[self.dofs]
         torques += nullspace_torques(mass, nullspace, self.initial_joint, data.qpos[self.qpos], data.qvel[self.dofs])
-        data.ctrl[self.ctrl] = np.minimum(np.maximum(torques, self.low), self.high)
+        np.minimum(np.maximum(torques, self.low), self.high, out=data.ctrl[self.ctrl])
 
 
 class RobosuiteTask(gym.Env):
