@@ -59,6 +59,10 @@ class Args:
     """commanded against achieved joint velocity of every joint of every joint-velocity arm (coordination.png)"""
     video: bool = False
     """an MP4 of one episode per checkpoint (episode.mp4, offscreen EGL rendering)"""
+    lift_stats: bool = False
+    """lift tasks: per checkpoint, how high the pot gets and how level it stays over the evaluation episodes
+    (lift_stats.csv, lift_stats.md): what separates a pot held level above the success height from one lifted
+    tilted, which the reward scores 0"""
     export: str | None = None
     """write each checkpoint's policy alone into this folder as {algorithm}_seed{seed}_step{step}.pt: the entries its
     script's deterministic_policy reads and the run's identity, no critic, optimizer, RNG state or buffer"""
@@ -245,6 +249,33 @@ def sweep_figure(rows, labels, episodes, path):
     axes[0].set_ylim(0, 1)
     axes[1].legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0))
     save_figure(fig, path)
+
+
+def lift_stats(module, checkpoint, label, env, args, progress):
+    """Lift tasks: the pot's path over the evaluation episodes, as means over them of each episode's highest and last
+    height, its largest and last tilt from the vertical, the share of steps it is level (r_dir = 1: tilt at most
+    envs.MAX_TILT_DEG) and above the success height."""
+    per_episode = []
+    for trace in play(module, checkpoint, env, args):
+        height = np.array([info["pot_height"] for info in trace["info"]])
+        tilt = np.degrees(np.arccos(np.clip([info["cos_tilt"] for info in trace["info"]], -1.0, 1.0)))
+        per_episode.append(
+            {
+                "max_height": height.max(),
+                "final_height": height[-1],
+                "max_tilt_deg": tilt.max(),
+                "final_tilt_deg": tilt[-1],
+                "level_fraction": np.mean(tilt <= envs.MAX_TILT_DEG),
+                "above_success_height_fraction": np.mean(height > envs.SUCCESS_HEIGHT),
+                "return": trace["return"],
+            }
+        )
+    progress.update(args.episodes)
+    return {
+        "checkpoint": label,
+        "episodes": args.episodes,
+        **{k: float(np.mean([e[k] for e in per_episode])) for k in per_episode[0]},
+    }
 
 
 def baseline_policy(name, action_space, rng):
@@ -437,10 +468,12 @@ def write_video(module, checkpoint, env_id, args, path):
 
 def main(args: Args):
     """Run what the flags ask for; every check that can fail runs before anything is written."""
-    analyses = args.sweep or args.mask or args.latents or args.coordination or args.video or args.export is not None
+    analyses = args.sweep or args.mask or args.latents or args.coordination or args.video or args.lift_stats
+    analyses = analyses or args.export is not None
     if not (analyses or args.baselines):
         raise ValueError(
-            "nothing to do: choose one or more of --sweep --mask --latents --coordination --video --export --baselines"
+            "nothing to do: choose one or more of --sweep --mask --latents --coordination --video --lift-stats "
+            "--export --baselines"
         )
     if analyses and not args.checkpoints:
         raise ValueError("give at least one checkpoint (--baselines alone needs none, only --env)")
@@ -467,8 +500,8 @@ def main(args: Args):
     for path, (module, checkpoint) in zip(args.checkpoints, loaded):
         if (args.mask or args.latents) and checkpoint["algorithm"] != "clas_sac":
             raise ValueError(f"--mask and --latents are CLAS-only: {path!r} is a {checkpoint['algorithm']} checkpoint")
-    if args.latents and "lift" not in env_id:
-        raise ValueError(f"--latents correlates the latent with the pot's height: a lift task, not {env_id!r}")
+    if (args.latents or args.lift_stats) and "lift" not in env_id:
+        raise ValueError(f"--latents and --lift-stats follow the pot's height: a lift task, not {env_id!r}")
     labels = [checkpoint["algorithm"] for _, checkpoint in loaded]
     if len(set(labels)) < len(labels):  # two runs of one algorithm: name them by run
         labels = [f"{checkpoint['algorithm']} ({checkpoint['run_name']})" for _, checkpoint in loaded]
@@ -483,18 +516,20 @@ def main(args: Args):
         print("wrote " + ", ".join(results["export"]))
     n_ranges = len(parse_ranges(args.force_ranges))
     total = (args.sweep * n_ranges * len(loaded) + args.mask * 2 * len(loaded)) * args.episodes
-    total += len(args.baselines) * len(args.baseline_seeds) * args.episodes
+    total += len(args.baselines) * len(args.baseline_seeds) * args.episodes + args.lift_stats * len(loaded) * args.episodes
     with tqdm(total=total, desc="episodes", dynamic_ncols=True) as progress:
         if args.baselines:
             results["baselines"] = baselines(env_id, args, progress)
         if args.sweep:
             results["sweep"] = sweep(loaded, labels, env_id, args, progress)
         env = make_env(env_id, args.max_episode_steps)
-        mask_rows, correlation_rows = [], []
+        mask_rows, correlation_rows, lift_rows = [], [], []
         for (module, checkpoint), label in zip(loaded, labels):
             stem = os.path.join(args.out, "" if len(loaded) == 1 else f"{label.replace(' ', '_')}_")
             if args.mask:
                 mask_rows += mask_ablation(module, checkpoint, label, env, args, progress)
+            if args.lift_stats:
+                lift_rows.append(lift_stats(module, checkpoint, label, env, args, progress))
             if args.latents:
                 rows = latent_analysis(module, checkpoint, env, args, stem)
                 correlation_rows += [{"checkpoint": label, **row} for row in rows]
@@ -508,11 +543,14 @@ def main(args: Args):
     if args.mask:
         write_table(os.path.join(args.out, "mask"), mask_rows)
         results["mask"] = mask_rows
+    if args.lift_stats:
+        write_table(os.path.join(args.out, "lift_stats"), lift_rows)
+        results["lift_stats"] = lift_rows
     if args.latents:
         # columns: the rows' keys, checkpoint first
         write_table(os.path.join(args.out, "latent_correlation"), correlation_rows)
         results["latents"] = correlation_rows
-    for name in ("baselines", "sweep", "mask", "latent_correlation"):
+    for name in ("baselines", "sweep", "mask", "lift_stats", "latent_correlation"):
         if os.path.exists(os.path.join(args.out, name + ".md")):
             print(open(os.path.join(args.out, name + ".md")).read())
     return results

@@ -302,3 +302,16 @@ def test_baselines_without_a_checkpoint_need_a_task(tmp_path):
         run(tmp_path, [], baselines=("zero",))
     with pytest.raises(ValueError, match="give at least one checkpoint"):
         run(tmp_path, [], sweep=True)
+
+
+def test_lift_stats_are_the_episodes_pot_heights_and_tilts(tmp_path, checkpoints, monkeypatch):
+    traces = recorded_episodes(monkeypatch)
+    [row] = run(tmp_path, checkpoints[:1], lift_stats=True)["lift_stats"]
+    assert row["checkpoint"] == "sac_single" and row["episodes"] == 2 and len(traces) == 2
+    heights = [[info["pot_height"] for info in t["info"]] for t in traces]
+    tilts = [np.degrees(np.arccos(np.clip([info["cos_tilt"] for info in t["info"]], -1, 1))) for t in traces]
+    assert row["max_height"] == pytest.approx(np.mean([max(h) for h in heights]))
+    assert row["final_tilt_deg"] == pytest.approx(np.mean([t[-1] for t in tilts]))
+    r_dir = [[info["r_dir"] for info in t["info"]] for t in traces]  # the reward's own level test
+    assert row["level_fraction"] == pytest.approx(np.mean([np.mean(r) for r in r_dir]))
+    assert (tmp_path / "out" / "lift_stats.md").exists()
