@@ -505,6 +505,8 @@ def main(args: Args):
     labels = [checkpoint["algorithm"] for _, checkpoint in loaded]
     if len(set(labels)) < len(labels):  # two runs of one algorithm: name them by run
         labels = [f"{checkpoint['algorithm']} ({checkpoint['run_name']})" for _, checkpoint in loaded]
+    if len(set(labels)) < len(labels):  # two checkpoints of one run: and by step
+        labels = [f"{label}, step {checkpoint['global_step']}" for label, (_, checkpoint) in zip(labels, loaded)]
 
     os.makedirs(args.out, exist_ok=True)
     results = {}

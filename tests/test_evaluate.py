@@ -315,3 +315,11 @@ def test_lift_stats_are_the_episodes_pot_heights_and_tilts(tmp_path, checkpoints
     r_dir = [[info["r_dir"] for info in t["info"]] for t in traces]  # the reward's own level test
     assert row["level_fraction"] == pytest.approx(np.mean([np.mean(r) for r in r_dir]))
     assert (tmp_path / "out" / "lift_stats.md").exists()
+
+
+def test_two_checkpoints_of_one_run_are_labelled_by_their_steps(tmp_path):
+    run_dir = clas_sac.main(toy_args(clas_sac, tmp_path, save_model=True, save_interval=150))
+    paths = [os.path.join(run_dir, "checkpoints", f"step_{step}.pt") for step in (150, 300)]
+    rows = evaluate.main(evaluate.Args(tuple(paths), mask=True, episodes=1, out=str(tmp_path / "out")))["mask"]
+    name = os.path.basename(run_dir)
+    assert [r["checkpoint"] for r in rows] == [f"clas_sac ({name}), step {s}" for s in (150, 150, 300, 300)]
