@@ -294,10 +294,10 @@ def baselines(env_id, args, progress):
     rows = []
     for name in args.baselines:
         for seed in args.baseline_seeds:
-            traces = [
-                run_episode(baseline_policy(name, env.action_space, np.random.default_rng([seed, k])), env, reset_seed)
-                for k, reset_seed in enumerate(episode_seed(seed, EVAL_STREAM, k) for k in range(args.episodes))
-            ]
+            traces = []
+            for k in range(args.episodes):
+                policy = baseline_policy(name, env.action_space, np.random.default_rng([seed, k]))
+                traces.append(run_episode(policy, env, episode_seed(seed, EVAL_STREAM, k)))
             progress.update(args.episodes)
             returns = [t["return"] for t in traces]
             row = {
