@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import envs
+import run_utils
 import sac_single
 from helpers import assert_each_env_rows_chain, only_after, scalars, write
 
@@ -119,7 +120,7 @@ def test_checkpoint_round_trip_gives_bit_identical_mean_action(tmp_path, pendulu
     checkpoint = sac_single.load_checkpoint(path, "Pendulum-v1")
     trained = sac_single.Actor(env, hidden_dim=32)
     trained.load_state_dict(checkpoint["actor"])
-    sac_single.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
+    run_utils.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
 
     torch.manual_seed(123)  # a different initialisation, so the comparison below can fail
     reloaded = sac_single.Actor(env, hidden_dim=32)
@@ -137,7 +138,8 @@ def test_checkpoint_holds_the_actor_that_was_evaluated(pendulum_checkpoint):
     env = sac_single.make_env("Pendulum-v1", seed=1)
     actor = sac_single.Actor(env, hidden_dim=32)
     actor.load_state_dict(sac_single.load_checkpoint(path, "Pendulum-v1")["actor"])
-    eval_return, success_rate = sac_single.evaluate(actor, env, num_episodes=2, seed=1, device="cpu")
+    policy = run_utils.mean_action_policy(actor, "cpu")
+    eval_return, success_rate = run_utils.evaluate(policy, env, num_episodes=2, seed=1)
     assert success_rate is None
     assert scalars(run_dir)["eval/episodic_return"] == [(300, np.float32(eval_return))]
 
