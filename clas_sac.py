@@ -17,33 +17,51 @@ stream (`SharedNoise`), so their v_c agree without communication.
 Four defaults depart from the paper (docs/algorithms.md, "CLAS"; measured on dual-arm-peg-in-hole, README): the
 latent policies are regularized towards the prior (KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, the
 ELBO alone trains the decoders, the warm-up is 20k steps instead of 100k, and each v_i has at most 3 entries instead
-of u_i's; `--latent-regularizer entropy --actor-trains-decoders --warmup-steps 100000 --latent-agent-dim 7` is the
-paper's behaviour on the Panda tasks (7 joints per arm).
+of as many as u_i.
 
     python clas_sac.py --env four-arm-lift --seed 1
     python clas_sac.py --env dual-arm-lift --observability full
+    python clas_sac.py --env four-arm-lift --latent-regularizer entropy --actor-trains-decoders --warmup-steps 100000
+
+The last is the paper's configuration. The paper gives no latent sizes: v_i as large as u_i (`--latent-agent-dim
+None`, 7 on the Panda tasks: one entry per joint) and a 6-entry v_c (its example, a wrench on the object) are this
+project's reading of it, not the paper's numbers.
 
 The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py clas_sac.py` shows the method.
 """
 
 import os
-import random
 import time
-import warnings
-from dataclasses import asdict, dataclass
-from typing import Literal, NamedTuple
+from dataclasses import dataclass
+from typing import Literal
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 import tyro
-from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import envs  # registers the project's tasks (envs.TASK_IDS) as gymnasium ids
+import run_utils
+from run_utils import (  # the run plumbing every algorithm script shares
+    ReplayBuffer,
+    Run,
+    buffer_rows,
+    check_run_args,
+    episode_seed,
+    evaluate,
+    get_rng_state,
+    make_env,
+    make_train_envs,
+    polyak_update,
+    restore,
+    resume_checkpoint,
+    scheduled_updates,
+    seed_everything,
+    set_rng_state,
+)
 
 ALGORITHM = "clas_sac"
 CHECKPOINT_FORMAT = 2  # 2: per-environment episode counters (--num-envs)
@@ -116,9 +134,10 @@ class Args:
     target_network_frequency: int = 1
     """the frequency of updates for the target networks, in gradient updates (Haarnoja et al. 2018, Table 1)"""
     alpha: float = 0.2
-    """entropy regularization coefficient (used only without --autotune)"""
+    """the temperature of every latent policy's regularizer, see --latent-regularizer (used only without --autotune)"""
     autotune: bool = True
-    """automatic tuning of the entropy coefficients, one per policy, target entropy -dim(v_k) (Haarnoja et al. 2018, Sec. 5)"""
+    """automatic tuning of the temperatures, one per policy (Haarnoja et al. 2018, Sec. 5): towards --target-kl (default), or
+    towards the target entropy -dim(v_k) with --latent-regularizer entropy"""
     hidden_dim: int = 256
     """units in each of the two hidden layers of policies, critics and prior (the paper: two hidden layers)"""
     eval_frequency: int = 10_000
@@ -132,8 +151,9 @@ class Args:
     observability: Literal["partial", "full"] = "partial"
     """partial: v = [v_1..v_N, v_c], pi_i(v_i | o_i) and a shared pi_c(v_c | o_c); full: v = v_c, one pi(v | o)"""
     latent_agent_dim: int | None = 3
-    """size of each agent's latent v_i (partial only), at most that agent's action size; None: the action size, as the
-    paper (7 on the Panda tasks), which a long warm-up's uniform actions need; after the short one 3 learned better"""
+    """size of each agent's latent v_i (partial only), at most that agent's action size; None: the action size (this
+    project's reading of the paper: 7 on the Panda tasks), which a long warm-up's uniform actions need; after the short
+    one 3 learned better"""
     latent_shared_dim: int | None = None
     """size of the central latent v_c; None: 6 under partial observability (the paper's example: a wrench on the object), the
     joint action size under full"""
@@ -155,92 +175,6 @@ class Args:
     actor_trains_decoders: bool = False
     """whether the actor loss also trains the decoders, through the decoded action (the paper's: "the policy updates also
     affect the decoder"; on dual-arm-peg-in-hole it wiped out the latent model, README); off, the ELBO alone trains them"""
-    mask_shared_latent: bool = False
-    """replace v_c with zeros when acting in evaluations (the paper's masking ablation); training is unchanged"""
-    save_latents: bool = False
-    """write the first evaluation episode's observations, latent and decoded actions to `{run_dir}/latents/step_{N}.npz`"""
-
-
-# Flags that may differ between a run and its resumption: they do not change the numbers.
-RESUME_MAY_CHANGE = {
-    "exp_name",
-    "cuda",
-    "torch_threads",
-    "track",
-    "wandb_project_name",
-    "wandb_entity",
-    "capture_video",
-    "runs_dir",
-    "save_model",
-    "save_interval",
-    "save_buffer",
-    "resume",
-    "total_timesteps",
-    "save_latents",
-}
-
-
-def make_env(env_id, seed, capture_video=False, video_folder=None, max_episode_steps=None):
-    """One environment with episode statistics (make_vec_env wraps it for training).
-
-    With `capture_video` the env renders rgb_array frames and is wrapped (outermost) in
-    RecordVideo, which `evaluate` starts and stops; if rendering or moviepy is unavailable,
-    it warns once and returns the env without video rather than failing mid-run.
-    """
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    if capture_video:
-        env = None
-        try:
-            env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, render_mode="rgb_array", **kwargs))
-            env.reset(seed=seed)
-            frame = env.render()  # fail now, not at the first evaluation
-            if not isinstance(frame, np.ndarray):
-                raise RuntimeError(f"render() returned {type(frame).__name__}, not an rgb_array frame")
-            env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: False)
-            env.action_space.seed(seed)
-            return env
-        except Exception as error:
-            warnings.warn(
-                f"--capture-video: cannot record videos of {env_id} ({type(error).__name__}: "
-                f"{error}); continuing without video"
-            )
-            if env is not None:
-                env.close()
-    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, **kwargs))
-    env.action_space.seed(seed)
-    return env
-
-
-def make_vec_env(env, env_id, num_envs, seed, max_episode_steps=None):
-    """The training environments: `env` itself for one (SyncVectorEnv, in this process), else
-    `num_envs` new ones, one subprocess each (AsyncVectorEnv). No autoreset: the loop resets each
-    environment itself, with its own episode seeds."""
-    mode = gym.vector.AutoresetMode.DISABLED
-    if num_envs == 1:
-        vec_env = gym.vector.SyncVectorEnv([lambda: env], autoreset_mode=mode)
-    else:
-        env_fn = lambda: make_env(env_id, seed, max_episode_steps=max_episode_steps)  # noqa: E731
-        vec_env = gym.vector.AsyncVectorEnv([env_fn] * num_envs, autoreset_mode=mode)
-    vec_env.action_space.seed(seed)
-    return vec_env
-
-
-def scheduled_updates(first_step, last_step, train_frequency, gradient_steps):
-    """The gradient updates due after environment steps first_step..last_step, as (step, update number) pairs:
-    `gradient_steps` updates after every `train_frequency`-th step (SB3's train_freq and gradient_steps).
-    Updates are numbered from 1 as if the schedule ran from step 0, so update n follows step n at F = G = 1;
-    --policy-frequency and --target-network-frequency count these numbers."""
-    return [
-        (step, (step // train_frequency - 1) * gradient_steps + g)
-        for step in range(first_step, last_step + 1)
-        if step % train_frequency == 0
-        for g in range(1, gradient_steps + 1)
-    ]
-
-
-def episode_seed(seed, stream, episode):
-    """Reset seed of one episode: a hash of (run seed, stream: 0 train / 1 eval / 2 shared noise / 3 diagnostics, index)."""
-    return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
 
 
 # ALGO LOGIC: initialize agent here:
@@ -419,7 +353,7 @@ class LatentLayout:
             self.decoder_latent = [torch.arange(shared_size, device=device)] * len(obs_i)
             lat_c = torch.arange(shared_size, device=device)
         self.shared_policy = len(self.policy_sizes) - 1  # index of pi_c among the policies
-        self.shared_latent = lat_c  # v_c's entries of v, zeroed by --mask-shared-latent
+        self.shared_latent = lat_c  # v_c's entries of v, zeroed by act's mask_shared_latent (evaluate.py --mask)
         self.latent_dim = sum(self.policy_sizes)
 
 
@@ -491,76 +425,13 @@ class LatentActionModel(nn.Module):
         return reconstruction, kl, torch.tanh(mean_u)
 
 
-class ReplayBufferSamples(NamedTuple):
-    observations: torch.Tensor
-    actions: torch.Tensor
-    next_observations: torch.Tensor
-    terminations: torch.Tensor
-    rewards: torch.Tensor
-
-
-class ReplayBuffer:
-    """FIFO of transitions, kept as tensors on `device` so that sampling copies nothing from the host."""
-
-    def __init__(self, buffer_size, obs_dim, act_dim, device):
-        self.buffer_size, self.device = buffer_size, device
-        self.observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
-        self.next_observations = torch.zeros((buffer_size, obs_dim), dtype=torch.float32, device=device)
-        self.actions = torch.zeros((buffer_size, act_dim), dtype=torch.float32, device=device)
-        self.rewards = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
-        # 1 only for a true terminal state; a time-limit truncation stores 0 and is bootstrapped through
-        self.terminations = torch.zeros((buffer_size, 1), dtype=torch.float32, device=device)
-        self.pos, self.full = 0, False
-
-    @property
-    def size(self):
-        return self.buffer_size if self.full else self.pos
-
-    def add(self, obs, next_obs, actions, rewards, terminations):
-        """One transition per environment: row k of every argument is environment k's."""
-        n = len(rewards)
-        idx = torch.arange(self.pos, self.pos + n, device=self.device) % self.buffer_size
-        self.observations[idx] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        self.next_observations[idx] = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
-        self.actions[idx] = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
-        self.rewards[idx] = torch.as_tensor(rewards, dtype=torch.float32, device=self.device).view(-1, 1)
-        self.terminations[idx] = torch.as_tensor(terminations, dtype=torch.float32, device=self.device).view(-1, 1)
-        self.full = self.full or self.pos + n >= self.buffer_size
-        self.pos = (self.pos + n) % self.buffer_size
-
-    def sample(self, batch_size):
-        idx = torch.randint(0, self.size, (batch_size,), device=self.device)  # with replacement, as SB3/CleanRL
-        return ReplayBufferSamples(
-            self.observations[idx], self.actions[idx], self.next_observations[idx], self.terminations[idx], self.rewards[idx]
-        )
-
-    def state_dict(self):
-        # clone: torch.save writes a slice's whole storage, all buffer_size rows (0.55 GB on a peg-in-hole run), not n
-        n = self.size
-        return {
-            "pos": self.pos,
-            "full": self.full,
-            "observations": self.observations[:n].cpu().clone(),
-            "next_observations": self.next_observations[:n].cpu().clone(),
-            "actions": self.actions[:n].cpu().clone(),
-            "rewards": self.rewards[:n].cpu().clone(),
-            "terminations": self.terminations[:n].cpu().clone(),
-        }
-
-    def load_state_dict(self, state):
-        n = state["observations"].shape[0]
-        for name in ("observations", "next_observations", "actions", "rewards", "terminations"):
-            getattr(self, name)[:n] = state[name].to(self.device)
-        self.pos, self.full = state["pos"], state["full"]
-
-
 # Losses, as the loop below calls them (Haarnoja et al. 2018); tests/test_losses.py checks each on known numbers.
-def soft_bellman_target(rewards, terminations, next_q1, next_q2, next_log_pi, alpha, gamma):
-    """r + gamma * (1 - terminated) * (min(Q1', Q2') - sum_k alpha_k * log pi_k(v'_k | .)), (batch,): the soft Bellman
-    backup (eq. 3) of the central critic, with every latent policy's log-prob (or its KL to the prior) at its own
-    temperature (next_log_pi: (batch, n_policies)) and the smaller of the twin target critics against
-    overestimation; a truncated episode bootstraps."""
-    min_qf_next_target = torch.min(next_q1, next_q2) - (alpha * next_log_pi).sum(1, keepdim=True)
+def soft_bellman_target(rewards, terminations, next_q1, next_q2, next_regularizers, alpha, gamma):
+    """r + gamma * (1 - terminated) * (min(Q1', Q2') - sum_k alpha_k * KL(pi_k || p_k)(o'_k)), (batch,): the soft
+    Bellman backup (eq. 3) of the central critic, with every latent policy's regularizer at its own temperature
+    (next_regularizers: (batch, n_policies); its KL to the prior, or log pi_k(v'_k | .) with --latent-regularizer
+    entropy) and the smaller of the twin target critics against overestimation; a truncated episode bootstraps."""
+    min_qf_next_target = torch.min(next_q1, next_q2) - (alpha * next_regularizers).sum(1, keepdim=True)
     return rewards.flatten() + (1 - terminations.flatten()) * gamma * min_qf_next_target.view(-1)
 
 
@@ -569,36 +440,23 @@ def critic_losses(q1, q2, target):
     return F.mse_loss(q1, target), F.mse_loss(q2, target)
 
 
-def policy_loss(log_pi, q1_pi, q2_pi, alpha):
-    """E[sum_k alpha_k * log pi_k(v_k | .) - min(Q1, Q2)(o, u)] (eq. 7), at v ~ pi(. | o) reparameterised, u its
-    decoded action."""
-    return ((alpha * log_pi).sum(1, keepdim=True) - torch.min(q1_pi, q2_pi)).mean()
+def policy_loss(regularizers, q1_pi, q2_pi, alpha):
+    """E[sum_k alpha_k * KL(pi_k || p_k)(o_k) - min(Q1, Q2)(o, u)] (eq. 7; log pi_k(v_k | .) in place of the KL with
+    --latent-regularizer entropy), at v ~ pi(. | o) reparameterised, u its decoded action."""
+    return ((alpha * regularizers).sum(1, keepdim=True) - torch.min(q1_pi, q2_pi)).mean()
 
 
-def temperature_loss(log_alpha, log_pi, target_entropy):
-    """sum_i -alpha_i * E[log pi_i + target entropy_i] (eq. 18, one per policy): descending it raises alpha_i while
-    policy i's entropy is below its target."""
-    return (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean(0).sum()
-
-
-def polyak_update(online, target, tau):
-    """target <- tau * online + (1 - tau) * target, parameter by parameter (Polyak averaging)."""
-    with torch.no_grad():
-        for param, target_param in zip(online.parameters(), target.parameters()):
-            target_param.lerp_(param, tau)
+def temperature_loss(log_alpha, regularizers, target_bonus):
+    """sum_k -alpha_k * E[regularizer_k + target_bonus_k] (eq. 18, one per policy): descending it raises alpha_k while
+    policy k's bonus -E[regularizer_k] is below its target: while its KL to the prior is above -target_bonus_k
+    (with --latent-regularizer entropy: while its entropy is below its target entropy)."""
+    return (-log_alpha.exp() * (regularizers.detach() + target_bonus)).mean(0).sum()
 
 
 def elbo_loss(reconstruction, kl, kl_weight):
     """The negative ELBO (paper eq. elbo_posg), batch mean: "
     "-(E_q[log p(u | o, v)] - kl_weight * KL(q(v | o, u) || p(v | o)))."""
     return -(reconstruction - kl_weight * kl).mean()
-
-
-def buffer_rows(rb, n, newest):
-    """Indices of the buffer's `n` newest (or oldest) rows, oldest first."""
-    n = min(n, rb.size)
-    start = (rb.pos - n) % rb.buffer_size if newest else (rb.pos if rb.full else 0)
-    return (torch.arange(n, device=rb.device) + start) % rb.buffer_size
 
 
 def latent_diagnostics(policy, model, rb, seed, n_obs=64, n_samples=16, n_rows=1024, eps=1e-3):
@@ -656,39 +514,18 @@ def act(policy, model, obs, mask_shared_latent=False, shared_noise=None, determi
     return v, model.decode_mean(obs, v)
 
 
-def evaluate(policy, model, env, num_episodes, seed, device, mask_shared_latent=False, video_name=None, record=False):
-    """Mean return of the mean latent action over `num_episodes` seeded episodes, and the success rate
-    (mean of info["success"] at each episode's last step; None if the env does not report it).
-    The same episode seeds are used at every evaluation, so the curve compares like with like.
-    With `record`, also the first episode's arrays: observations, latent actions, actions, rewards."""
-    returns, successes, trace = [], [], None
-    for episode in range(num_episodes):
-        obs, info = env.reset(seed=episode_seed(seed, 1, episode))
-        recording = video_name is not None and episode == 0 and isinstance(env, gym.wrappers.RecordVideo)
-        if recording:
-            env.start_recording(video_name)
-        steps = {"obs": [], "latent": [], "action": [], "reward": []}
-        episodic_return, done = 0.0, False
-        while not done:
-            with torch.no_grad():
-                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
-                v, action = act(policy, model, obs_t, mask_shared_latent, deterministic=True)
-            next_obs, reward, terminated, truncated, info = env.step(action[0].cpu().numpy())
-            if record and episode == 0:
-                for key, value in zip(steps, (obs, v[0].cpu().numpy(), action[0].cpu().numpy(), reward)):
-                    steps[key].append(value)
-            obs = next_obs
-            episodic_return += float(reward)
-            done = terminated or truncated
-        if recording:
-            env.stop_recording()
-        if record and episode == 0:
-            trace = {key: np.array(value) for key, value in steps.items()}
-        returns.append(episodic_return)
-        if "success" in info:
-            successes.append(float(info["success"]))
-    result = float(np.mean(returns)), (float(np.mean(successes)) if successes else None)
-    return (*result, trace) if record else result
+def mean_latent_policy(policy, model, device, mask_shared_latent=False):
+    """obs (numpy) -> (the decoded mean latent action, the latent action v), the policy `evaluate` and evaluate.py
+    play. With `mask_shared_latent`, v_c is replaced by zeros before decoding (evaluate.py --mask: the ablation)."""
+
+    def step(obs):
+        with torch.no_grad():
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
+            v, action = act(policy, model, obs_t, mask_shared_latent, deterministic=True)
+        return action[0].cpu().numpy(), v[0].cpu().numpy()
+
+    step.shared_latent = model.latent.shared_latent.cpu().numpy()  # v_c's entries of v, for the latent analysis
+    return step
 
 
 def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False):
@@ -706,15 +543,7 @@ def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False
     )
     policy.load_state_dict(checkpoint["policy"])
     model.load_state_dict(checkpoint["model"])
-
-    def step(obs):
-        with torch.no_grad():
-            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0)
-            v, action = act(policy, model, obs_t, mask_shared_latent, deterministic=True)
-        return action[0].cpu().numpy(), v[0].cpu().numpy()
-
-    step.shared_latent = latent.shared_latent.cpu().numpy()  # v_c's entries of v, for the latent analysis
-    return step
+    return mean_latent_policy(policy, model, device, mask_shared_latent)
 
 
 def check_args(args):
@@ -724,48 +553,14 @@ def check_args(args):
             f"--env {args.env!r} has no multi-agent layout: "
             f"CLAS needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
-    if args.total_timesteps <= 0:
-        raise ValueError(f"--total-timesteps must be positive, got {args.total_timesteps}")
+    check_run_args(args, positive=("model_hidden_dim", "latent_agent_dim", "latent_shared_dim", "decoder_std", "target_kl"))
     if not 0 <= args.warmup_steps < args.total_timesteps:
         raise ValueError(
             f"--warmup-steps must be in [0, --total-timesteps={args.total_timesteps}), got {args.warmup_steps}: "
             "otherwise the policies would never be trained"
         )
-    if args.batch_size <= 0:
-        raise ValueError(f"--batch-size must be positive, got {args.batch_size}")
     if args.buffer_size < args.batch_size:
         raise ValueError(f"--buffer-size must be at least --batch-size={args.batch_size}, got {args.buffer_size}")
-    for name in (
-        "train_frequency",
-        "gradient_steps",
-        "policy_frequency",
-        "target_network_frequency",
-        "hidden_dim",
-        "eval_episodes",
-        "save_interval",
-        "torch_threads",
-        "num_envs",
-        "model_hidden_dim",
-        "latent_agent_dim",
-        "latent_shared_dim",
-        "decoder_std",
-        "target_kl",
-    ):
-        if getattr(args, name) is not None and getattr(args, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.total_timesteps % args.num_envs:
-        raise ValueError(
-            f"--total-timesteps={args.total_timesteps} must be a multiple of --num-envs={args.num_envs}: "
-            "every iteration takes one step in each environment"
-        )
-    if args.eval_frequency < 0:
-        raise ValueError(f"--eval-frequency must be >= 0 (0: no evaluation), got {args.eval_frequency}")
-    if args.max_episode_steps is not None and args.max_episode_steps <= 0:
-        raise ValueError(f"--max-episode-steps must be positive, got {args.max_episode_steps}")
-    if not (0.0 <= args.gamma <= 1.0 and 0.0 < args.tau <= 1.0):
-        raise ValueError(f"need 0 <= --gamma <= 1 and 0 < --tau <= 1, got gamma={args.gamma}, tau={args.tau}")
-    if args.save_buffer and not args.save_model:
-        raise ValueError("--save-buffer saves the buffer into checkpoints: it needs --save-model")
     if args.observability == "full" and args.latent_agent_dim != Args.latent_agent_dim:
         raise ValueError(
             f"--latent-agent-dim={args.latent_agent_dim} sizes v_i, which exists only with --observability partial"
@@ -774,130 +569,20 @@ def check_args(args):
         raise ValueError(f"need --kl-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.model_lr}")
 
 
-def save_checkpoint(path, checkpoint):
-    """Write atomically (temporary file, then rename): a run killed while saving leaves no corrupt checkpoint.
-    Weights that are not finite are not saved (FloatingPointError), so the newest checkpoint is a good one."""
-    for name, part in checkpoint.items():  # the networks' state dicts and the buffer: flat dicts of tensors
-        if isinstance(part, dict):
-            for key, value in part.items():
-                if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
-                    raise FloatingPointError(
-                        f"{path} not saved: {name}.{key} holds values that are not finite (the run diverged)"
-                    )
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    torch.save(checkpoint, path + ".tmp")
-    os.replace(path + ".tmp", path)
-
-
-class FiniteSummaryWriter(SummaryWriter):
-    """A SummaryWriter that ends the run with one clear error when a loss or diagnostic it logs is not finite.
-    Those values are read from the device for logging anyway: the check adds no read to the update step."""
-
-    def add_scalar(self, tag, scalar_value, global_step=None, *args, **kwargs):
-        if tag.startswith(("losses/", "diagnostics/")) and not np.isfinite(scalar_value):
-            self.flush()  # what was logged before stays readable
-            raise FloatingPointError(
-                f"step {global_step}: {tag} is {scalar_value}: the run diverged; its newest checkpoint is its last good one"
-            )
-        super().add_scalar(tag, scalar_value, global_step, *args, **kwargs)
-
-
 def load_checkpoint(path, env_id=None, device="cpu"):
     """Load a clas_sac checkpoint with `weights_only=True`; ValueError if it is not one, or is for another task."""
-    try:
-        checkpoint = torch.load(path, map_location=device, weights_only=True)
-    except Exception as error:
-        raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
-    if not isinstance(checkpoint, dict) or "algorithm" not in checkpoint:
-        raise ValueError(
-            f"{path!r} is not a checkpoint of this project (no 'algorithm' entry); expected one written by {ALGORITHM}"
-        )
-    if checkpoint["algorithm"] != ALGORITHM:
-        raise ValueError(f"checkpoint {path!r} was written by {checkpoint['algorithm']!r}, expected {ALGORITHM!r}")
-    if checkpoint.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path!r} has format {checkpoint.get('format')!r}, expected {CHECKPOINT_FORMAT}")
-    if env_id is not None and checkpoint["env_id"] != env_id:
-        raise ValueError(f"checkpoint {path!r} is for env {checkpoint['env_id']!r}, expected {env_id!r}")
-    return checkpoint
-
-
-def get_rng_state(vec_env, shared_noise):
-    """Every RNG the training draws from, as tensors, lists and ints (loadable with weights_only=True).
-    Not the environments' own: each episode starts from a seeded reset, which reseeds them."""
-    np_state = np.random.get_state()
-    return {
-        "python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
-        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "action_space": vec_env.action_space.np_random.bit_generator.state,
-        "shared_noise": shared_noise.generator.get_state(),
-    }
-
-
-def set_rng_state(state, vec_env, shared_noise):
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    name, keys, *rest = state["numpy"]
-    np.random.set_state((name, np.array(keys, dtype=np.uint32), *rest))
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    vec_env.action_space.np_random.bit_generator.state = state["action_space"]
-    shared_noise.generator.set_state(state["shared_noise"])
+    return run_utils.load_checkpoint(path, ALGORITHM, CHECKPOINT_FORMAT, env_id, device)
 
 
 def main(args: Args) -> str:
     """Train; return the run directory. Every check that can fail runs before that directory exists."""
     check_args(args)
-    checkpoint = None
-    if args.resume is not None:
-        checkpoint = load_checkpoint(args.resume, args.env)
-        if checkpoint.get("policy_only"):
-            raise ValueError(
-                f"--resume {args.resume}: a policy-only export (evaluate.py --export) holds no critic, optimizer or "
-                "buffer; resume from a training checkpoint"
-            )
-        for name, before in (("latent_regularizer", "entropy"), ("actor_trains_decoders", True)):  # flags added later:
-            checkpoint["args"].setdefault(name, before)  # a checkpoint without one ran as the flag's value `before`
-        changed = {
-            k: (v, getattr(args, k))
-            for k, v in checkpoint["args"].items()
-            if k not in RESUME_MAY_CHANGE and getattr(args, k, v) != v
-        }
-        if changed:
-            raise ValueError(
-                f"--resume {args.resume}: flags differ from the checkpoint's run (name: checkpoint, now): {changed}"
-            )
-        if args.total_timesteps <= checkpoint["global_step"]:
-            raise ValueError(
-                f"--total-timesteps={args.total_timesteps} must exceed the checkpoint's step {checkpoint['global_step']}"
-            )
-    if args.track:
-        try:
-            import wandb
-        except ImportError as error:
-            raise ImportError("--track logs to Weights & Biases, which is not installed: pip install wandb") from error
-
-    # TRY NOT TO MODIFY: seeding
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.torch_threads)
-    if args.torch_deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS, must precede CUDA's init
-        torch.backends.cudnn.deterministic = True
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    # env setup: built before the run directory, so a task that cannot be built leaves nothing behind
-    env = make_env(args.env, args.seed, max_episode_steps=args.max_episode_steps)  # its spaces size the networks
-    if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(
-            f"--env {args.env!r}: "
-            f"only Box observation and action spaces are supported, got {env.observation_space}, {env.action_space}"
-        )
-    vec_env = make_vec_env(env, args.env, args.num_envs, args.seed, args.max_episode_steps)
+    # None without --resume; a checkpoint from before these flags ran with the entropy bonus and decoders in the actor loss
+    checkpoint = resume_checkpoint(
+        args, load_checkpoint, added_flags=(("latent_regularizer", "entropy"), ("actor_trains_decoders", True))
+    )
+    device = seed_everything(args)
+    env, vec_env = make_train_envs(args)  # env's spaces size the networks
 
     # CLAS: latent layout, policies, latent action model; central critics on the original actions
     latent = LatentLayout(env.unwrapped.layout, args.observability, args.latent_agent_dim, args.latent_shared_dim, device)
@@ -913,91 +598,60 @@ def main(args: Args) -> str:
     qf2_target.load_state_dict(qf2.state_dict())
     # fused=True: one Adam kernel per step over all of an optimizer's parameters, not a loop of small ops per tensor
     q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr, fused=True)
-    # the actor loss trains the policies and, through the decoded actions, the decoders (paper Method;
-    # --no-actor-trains-decoders: the ELBO alone)
+    # the actor loss trains the policies; the ELBO alone trains the decoders (--actor-trains-decoders, the paper's
+    # Method: the actor loss trains them too, through the decoded actions)
     decoders = list(model.decoders.parameters()) if args.actor_trains_decoders else []
     actor_optimizer = optim.Adam(list(policy.parameters()) + decoders, lr=args.policy_lr, fused=True)
     model_optimizer = optim.Adam(list(model.parameters()), lr=args.model_lr, fused=True)
 
-    # Automatic entropy tuning (Haarnoja et al. 2018, Sec. 5), one temperature per latent policy:
-    # keep each policy's entropy near -dim(v_k)
+    # Automatic temperature tuning (Haarnoja et al. 2018, Sec. 5), one temperature per latent policy: keep each
+    # policy's KL to the prior near target_kl nats per latent entry (--latent-regularizer entropy: its entropy near
+    # -dim(v_k)). target_bonus: the target of each policy's bonus in the soft value, -KL (or the entropy)
+    log_alpha = a_optimizer = None
     if args.autotune:
-        target_entropy = -torch.tensor(latent.policy_sizes, dtype=torch.float32, device=device)
+        target_bonus = -torch.tensor(latent.policy_sizes, dtype=torch.float32, device=device)  # SAC's target entropy
         if args.latent_regularizer == "prior":  # the target of KL(pi_k || p_k) is target_kl nats per latent entry
-            target_entropy = args.target_kl * target_entropy
+            target_bonus = args.target_kl * target_bonus
         log_alpha = torch.zeros(len(latent.policy_sizes), requires_grad=True, device=device)
-        alpha = log_alpha.exp().detach()  # a tensor, not .item(): the update step never waits on the device
         a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
-    else:
-        alpha = torch.full((len(latent.policy_sizes),), args.alpha, device=device)
     kl_to = model.prior_kl if args.latent_regularizer == "prior" else None  # what the temperatures weigh, see Args
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # stores u, not v: latent actions would go stale
 
-    global_step = 0  # environment steps taken, in all environments together
-    episodes = [0] * args.num_envs  # index of each environment's current episode among its own
-    if checkpoint is not None:
-        for name, module in [
-            ("policy", policy),
-            ("model", model),
-            ("qf1", qf1),
-            ("qf2", qf2),
-            ("qf1_target", qf1_target),
-            ("qf2_target", qf2_target),
-            ("actor_optimizer", actor_optimizer),
-            ("q_optimizer", q_optimizer),
-            ("model_optimizer", model_optimizer),
-        ]:
-            module.load_state_dict(checkpoint[name])
-        if args.autotune:
-            with torch.no_grad():
-                log_alpha.copy_(checkpoint["log_alpha"])
-            a_optimizer.load_state_dict(checkpoint["a_optimizer"])
-            alpha = log_alpha.exp().detach()
-        global_step, episodes = checkpoint["global_step"], checkpoint["episodes"]
-        if checkpoint["buffer"] is not None:
-            rb.load_state_dict(checkpoint["buffer"])
-        else:
-            warnings.warn(
-                f"{args.resume} holds no replay buffer (--save-buffer): continuing from an empty one, not an exact resume"
-            )
-        if not checkpoint["episode_boundary"]:
-            warnings.warn(f"{args.resume} was taken mid-episode: the episodes under way restart, not an exact resume")
-        run_name = checkpoint["run_name"]
-    else:
-        run_name = f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    # what a checkpoint holds besides the step, the RNGs and the buffer; --resume loads them in place
+    parts = {
+        "policy": policy,
+        "model": model,
+        "qf1": qf1,
+        "qf2": qf2,
+        "qf1_target": qf1_target,
+        "qf2_target": qf2_target,
+        "actor_optimizer": actor_optimizer,
+        "q_optimizer": q_optimizer,
+        "model_optimizer": model_optimizer,
+        "a_optimizer": a_optimizer,
+        "log_alpha": log_alpha,
+    }
+    # global_step: environment steps taken, in all environments together; episodes: each environment's own count
+    global_step, episodes, run_name = restore(checkpoint, parts, rb, args)
+    # a tensor, one temperature per policy: the update never waits on the device
+    alpha = log_alpha.exp().detach() if args.autotune else torch.full((len(latent.policy_sizes),), args.alpha, device=device)
 
     # From here on the run directory exists; INCOMPLETE marks it until the run finishes.
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "INCOMPLETE"), "w") as f:
-        f.write("this run has not finished (running, crashed or interrupted); continue it with --resume CHECKPOINT\n")
-    if args.track:
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    # purge_step: TensorBoard drops what the interrupted process logged after the checkpoint
-    writer = FiniteSummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint is not None else None)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
+    run = Run(args, ALGORITHM, CHECKPOINT_FORMAT, run_name, resumed_at=None if checkpoint is None else global_step)
+    writer = run.writer
     eval_env = None
     if args.eval_frequency > 0:
-        eval_env = make_env(args.env, args.seed, args.capture_video, os.path.join(run_dir, "videos"), args.max_episode_steps)
+        eval_env = make_env(args.env, args.seed, args.capture_video, os.path.join(run.dir, "videos"), args.max_episode_steps)
+    eval_policy = mean_latent_policy(policy, model, device)
 
     # TRY NOT TO MODIFY: start the game
     # environment k's j-th episode is episode j * N + k of the run: seeded, so reproducible after a resume
     seeds = lambda: [episode_seed(args.seed, 0, j * args.num_envs + k) for k, j in enumerate(episodes)]  # noqa: E731
     obs, _ = vec_env.reset(seed=seeds())
     if checkpoint is not None:
-        set_rng_state(checkpoint["rng"], vec_env, shared_noise)  # last: everything above drew from freshly seeded RNGs
-    next_save = (global_step // args.save_interval + 1) * args.save_interval
+        # last: everything above drew from freshly seeded RNGs
+        set_rng_state(checkpoint["rng"], vec_env, shared_noise=shared_noise.generator)
     start_step, start_time, last_return = global_step, time.time(), float("nan")
     progress = tqdm(total=args.total_timesteps, initial=global_step, desc=run_name, dynamic_ncols=True)
     # global_step counts this iteration's steps too: one in each of the N environments
@@ -1066,14 +720,14 @@ def main(args: Args) -> str:
             if step <= args.warmup_steps:
                 continue
             with torch.no_grad():
-                # with --latent-regularizer prior the soft value's bonus is -KL to the prior, not the entropy
-                next_latents, next_log_pis, _ = policy.get_action(data.next_observations, kl_to=kl_to)
+                # the soft value's bonus: -KL(pi_k || p_k) to the prior (--latent-regularizer entropy: the entropy)
+                next_latents, next_regularizers, _ = policy.get_action(data.next_observations, kl_to=kl_to)
                 next_state_actions = model.decode_mean(data.next_observations, next_latents)
                 qf1_next_target = qf1_target(data.next_observations, next_state_actions)
                 qf2_next_target = qf2_target(data.next_observations, next_state_actions)
-                # soft Bellman backup (Haarnoja et al. 2018, eq. 3): every latent policy's entropy, each with its temperature
+                # soft Bellman backup (Haarnoja et al. 2018, eq. 3): every latent policy's regularizer at its temperature
                 next_q_value = soft_bellman_target(
-                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_log_pis, alpha, args.gamma
+                    data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_regularizers, alpha, args.gamma
                 )
 
             qf1_a_values = qf1(data.observations, data.actions).view(-1)
@@ -1090,24 +744,25 @@ def main(args: Args) -> str:
                 # frozen critics: the actor loss needs dQ/da only, so its backward skips the critics' weight gradients
                 qf1.requires_grad_(False)
                 qf2.requires_grad_(False)
-                model.decoders.requires_grad_(args.actor_trains_decoders)  # off: dQ/dv still flows through them
+                # decoders frozen by default (--actor-trains-decoders, the paper's, trains them); dQ/dv still flows through
+                model.decoders.requires_grad_(args.actor_trains_decoders)
                 for _ in range(args.policy_frequency):  # compensate for the delay: as many actor updates as steps
-                    # with --latent-regularizer prior, SPiRL's KL: stay near where the decoders were trained
-                    latents, log_pis, _ = policy.get_action(data.observations, kl_to=kl_to)
-                    pi = model.decode_mean(data.observations, latents)  # differentiable: the decoders learn too
+                    # the KL to the prior, as SPiRL: stay near where the decoders were trained (or log pi_k, see Args)
+                    latents, regularizers, _ = policy.get_action(data.observations, kl_to=kl_to)
+                    pi = model.decode_mean(data.observations, latents)  # differentiable in v (and the flag's decoders)
                     qf1_pi = qf1(data.observations, pi)
                     qf2_pi = qf2(data.observations, pi)
-                    # policy loss: E[sum_k alpha_k * log pi_k(v_k|o_k) - Q(o, decode(o, v))] (Haarnoja et al. 2018, eq. 7)
-                    actor_loss = policy_loss(log_pis, qf1_pi, qf2_pi, alpha)
+                    # policy loss: E[sum_k alpha_k * KL(pi_k || p_k) - Q(o, decode(o, v))] (Haarnoja et al. 2018, eq. 7)
+                    actor_loss = policy_loss(regularizers, qf1_pi, qf2_pi, alpha)
 
                     actor_optimizer.zero_grad()
                     actor_loss.backward()
                     actor_optimizer.step()
 
                     if args.autotune:
-                        # temperature loss (Haarnoja et al. 2018, eq. 18), one per policy
-                        # on the actor step's log_pis (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
-                        alpha_loss = temperature_loss(log_alpha, log_pis, target_entropy)
+                        # temperature loss (Haarnoja et al. 2018, eq. 18), one per policy, on the actor step's
+                        # regularizers (the pre-step actor's, as SB3), not on a second forward pass as CleanRL
+                        alpha_loss = temperature_loss(log_alpha, regularizers, target_bonus)
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
@@ -1140,67 +795,21 @@ def main(args: Args) -> str:
             progress.set_postfix(SPS=sps, episodic_return=f"{last_return:.1f}", refresh=False)
 
         if eval_env is not None and global_step % args.eval_frequency < args.num_envs:
-            eval_return, success_rate, trace = evaluate(
-                policy,
-                model,
-                eval_env,
-                args.eval_episodes,
-                args.seed,
-                device,
-                args.mask_shared_latent,
-                video_name=f"eval-step-{global_step}",
-                record=True,
+            eval_return, success_rate = evaluate(
+                eval_policy, eval_env, args.eval_episodes, args.seed, video_name=f"eval-step-{global_step}"
             )
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             if success_rate is not None:
                 writer.add_scalar("eval/success_rate", success_rate, global_step)
-            if args.save_latents:
-                os.makedirs(os.path.join(run_dir, "latents"), exist_ok=True)
-                np.savez(os.path.join(run_dir, "latents", f"step_{global_step}.npz"), **trace)
 
-        # checkpoint at the first step at or after each save interval at which every environment's
-        # episode ends (exact resume), and at the end
-        if args.save_model and ((dones.all() and global_step >= next_save) or global_step == args.total_timesteps):
-            save_checkpoint(
-                os.path.join(run_dir, "checkpoints", f"step_{global_step}.pt"),
-                {
-                    "algorithm": ALGORITHM,
-                    "format": CHECKPOINT_FORMAT,
-                    "env_id": args.env,
-                    "args": asdict(args),
-                    "run_name": run_name,
-                    "global_step": global_step,
-                    "episodes": episodes,
-                    "episode_boundary": bool(dones.all()),
-                    "policy": policy.state_dict(),
-                    "model": model.state_dict(),
-                    "qf1": qf1.state_dict(),
-                    "qf2": qf2.state_dict(),
-                    "qf1_target": qf1_target.state_dict(),
-                    "qf2_target": qf2_target.state_dict(),
-                    "actor_optimizer": actor_optimizer.state_dict(),
-                    "q_optimizer": q_optimizer.state_dict(),
-                    "model_optimizer": model_optimizer.state_dict(),
-                    "a_optimizer": a_optimizer.state_dict() if args.autotune else None,
-                    "log_alpha": log_alpha.detach().cpu() if args.autotune else None,
-                    "rng": get_rng_state(vec_env, shared_noise),
-                    "buffer": rb.state_dict() if args.save_buffer else None,
-                },
-            )
-            next_save = (global_step // args.save_interval + 1) * args.save_interval
+        rng = get_rng_state(vec_env, shared_noise=shared_noise.generator)
+        run.save(global_step, episodes, dones, parts, rng, rb)  # with --save-model, see Run.save
         progress.update(args.num_envs)
 
     progress.close()
-    vec_env.close()
-    env.close()
-    if eval_env is not None:
-        eval_env.close()
-    writer.close()
-    if args.track:
-        wandb.finish()
-    os.remove(os.path.join(run_dir, "INCOMPLETE"))
-    return run_dir
+    run.finish(vec_env, env, eval_env)
+    return run.dir
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(tyro.cli(Args, description=__doc__))

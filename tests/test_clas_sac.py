@@ -11,6 +11,7 @@ import torch
 import clas_sac
 import envs
 import helpers
+import run_utils
 from helpers import scalars
 
 KEYS = {
@@ -200,7 +201,7 @@ def test_short_run_on_every_task_reaches_sac_and_round_trips(tmp_path, task, obs
     before = clas_sac.act(*rebuilt, obs, deterministic=True)[1]
     rebuilt[0].load_state_dict(checkpoint["policy"])
     rebuilt[1].load_state_dict(checkpoint["model"])
-    clas_sac.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
+    run_utils.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
     again = clas_sac.load_checkpoint(str(tmp_path / "again.pt"), task)
     reloaded = [clas_sac.Policy(latent, 32), clas_sac.LatentActionModel(latent, obs_dim, act_dim, 32, 32)]
     reloaded[0].load_state_dict(again["policy"])
@@ -223,13 +224,6 @@ def test_same_seed_same_numbers_and_resume_matches(tmp_path):
     expected = {tag: [(s, v) for s, v in events if s > 60] for tag, events in scalars(first).items()}
     assert expected["losses/actor_loss"] and expected["losses/elbo"]
     assert scalars(resumed) == expected
-
-
-def test_save_latents_writes_the_evaluation_episode(tmp_path):
-    run_dir = clas_sac.main(tiny_args(tmp_path, eval_frequency=120, save_latents=True))
-    trace = np.load(os.path.join(run_dir, "latents", "step_120.npz"))
-    assert trace["latent"].shape == (30, 3 + 3 + 6) and trace["action"].shape == (30, 14) and trace["obs"].shape == (30, 49)
-    assert np.abs(trace["latent"]).max() < 1 and np.abs(trace["action"]).max() <= 1
 
 
 @pytest.mark.parametrize(
@@ -338,7 +332,8 @@ def test_the_prior_regularizer_alone_pulls_saturated_latent_policies_back_onto_t
 
 
 def test_a_checkpoint_from_before_the_flags_resumes_only_with_the_behaviour_it_ran(tmp_path):
-    # written before --latent-regularizer and --actor-trains-decoders existed: the entropy bonus, decoders in the actor loss
+    # written before --latent-regularizer and --actor-trains-decoders existed: the entropy bonus, decoders in the actor loss;
+    # and with --save-latents and --mask-shared-latent, evaluation-only flags since removed (evaluate.py --latents, --mask)
     run_dir = clas_sac.main(
         tiny_args(
             tmp_path / "a",
@@ -351,6 +346,7 @@ def test_a_checkpoint_from_before_the_flags_resumes_only_with_the_behaviour_it_r
     )
     checkpoint = torch.load(os.path.join(run_dir, "checkpoints", "step_60.pt"), weights_only=False)
     del checkpoint["args"]["latent_regularizer"], checkpoint["args"]["actor_trains_decoders"]
+    checkpoint["args"].update(save_latents=True, mask_shared_latent=True)
     old = str(tmp_path / "old.pt")
     torch.save(checkpoint, old)
     with pytest.raises(

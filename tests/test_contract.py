@@ -9,7 +9,6 @@ What is specific to one algorithm stays in its own test file.
 """
 
 import importlib
-import io
 import math
 import os
 
@@ -19,6 +18,7 @@ import pytest
 import torch
 
 import envs
+import run_utils
 from helpers import assert_each_env_rows_chain, only_after, scalars, tiny_args, write
 
 KEYS = {
@@ -46,19 +46,6 @@ def multi(request):
 @pytest.fixture(scope="module", params=["laser_sac", "clas_sac"])
 def latent(request):
     return importlib.import_module(request.param)
-
-
-@pytest.mark.parametrize("script", ["sac_single", "sac_sharedq", "sac_fulldec", "laser_sac", "clas_sac"])
-def test_a_saved_buffer_holds_only_its_filled_rows(script):
-    module = importlib.import_module(script)
-    rb = module.ReplayBuffer(100_000, 5, 2, "cpu")
-    rb.add(np.ones((3, 5)), np.ones((3, 5)), np.ones((3, 2)), np.ones(3), np.zeros(3))
-    saved = io.BytesIO()
-    torch.save(rb.state_dict(), saved)
-    assert saved.tell() < 20_000  # 3 rows; all 100k rows would be 5.6 MB
-    again = module.ReplayBuffer(100_000, 5, 2, "cpu")
-    again.load_state_dict(torch.load(io.BytesIO(saved.getvalue()), weights_only=True))
-    assert again.size == 3 and torch.equal(again.observations[:3], rb.observations[:3])
 
 
 @pytest.mark.parametrize("task", envs.TASK_IDS)
@@ -90,7 +77,7 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     run_dir, _ = dual_lift_run
     checkpoint = multi.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
     env = gym.make("dual-arm-lift", max_episode_steps=30)
-    multi.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
+    run_utils.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
     torch.manual_seed(123)  # another initialisation, so the comparison below can fail
     reloaded = multi.Policy(env, 32)
     obs = torch.as_tensor(env.reset(seed=0)[0]).unsqueeze(0)
@@ -102,7 +89,7 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     with torch.no_grad():
         assert torch.equal(reloaded.get_mean_action(obs)[0], torch.as_tensor(action))
     # the checkpoint holds the policy that was evaluated at that step
-    eval_return, success_rate = multi.evaluate(reloaded, env, num_episodes=1, seed=1, device="cpu")
+    eval_return, success_rate = run_utils.evaluate(run_utils.mean_action_policy(reloaded, "cpu"), env, 1, seed=1)
     assert scalars(run_dir)["eval/episodic_return"] == [(120, np.float32(eval_return))]
     assert success_rate in (0.0, 1.0)
     env.close()

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 import envs
 import helpers
 import laser_sac
+import run_utils
 from helpers import only_after, scalars, write
 
 KEYS = {
@@ -185,7 +186,7 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
     env = gym.make("dual-arm-lift", max_episode_steps=30)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    laser_sac.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
+    run_utils.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
     torch.manual_seed(123)  # another initialisation, so the comparison below can fail
     reloaded = laser_sac.Actor(obs_dim, act_dim, 32), laser_sac.LatentActionModel(obs_dim, env.action_space, act_dim, 32, 32)
     obs = torch.as_tensor(env.reset(seed=0)[0]).unsqueeze(0)
@@ -200,7 +201,7 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
         v, decoded = laser_sac.act(*reloaded, obs, deterministic=True)
         assert torch.equal(decoded[0], torch.as_tensor(action)) and torch.equal(v[0], torch.as_tensor(latent))
     # the checkpoint holds the policy and decoder that were evaluated at that step
-    eval_return, success_rate = laser_sac.evaluate(*reloaded, env, num_episodes=1, seed=1, device="cpu")
+    eval_return, success_rate = run_utils.evaluate(laser_sac.mean_latent_policy(*reloaded, "cpu"), env, num_episodes=1, seed=1)
     assert scalars(run_dir)["eval/episodic_return"] == [(120, np.float32(eval_return))]
     assert success_rate in (0.0, 1.0)
     env.close()
@@ -226,6 +227,23 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
     assert expected["losses/actor_loss"] and expected["losses/elbo"] and expected["eval/episodic_return"]
     assert scalars(resumed) == expected
     assert not os.path.exists(os.path.join(resumed, "INCOMPLETE"))
+
+
+def test_a_checkpoint_from_before_the_flags_changed_resumes_only_with_the_behaviour_it_ran(tmp_path, dual_lift_run):
+    full, args = dual_lift_run
+    checkpoint = torch.load(os.path.join(full, "checkpoints", "step_60.pt"), weights_only=True)
+    # written while --save-latents existed (evaluation only, now gone): it resumes, with the same numbers
+    checkpoint["args"]["save_latents"] = True
+    resumed = laser_sac.main(tiny_args(tmp_path / "a", **args, resume=write(tmp_path / "save_latents.pt", checkpoint)))
+    assert scalars(resumed) == only_after(scalars(full), 60)
+    # written before --latent-regularizer and --actor-trains-decoders existed: the entropy bonus, the decoder in the actor loss
+    del checkpoint["args"]["latent_regularizer"], checkpoint["args"]["actor_trains_decoders"]
+    before_the_flags = write(tmp_path / "before.pt", checkpoint)
+    with pytest.raises(
+        ValueError, match=r"flags differ from the checkpoint's run .*'latent_regularizer': \('entropy', 'prior'\)"
+    ):
+        laser_sac.main(tiny_args(tmp_path / "b", **args, resume=before_the_flags))
+    assert not (tmp_path / "b").exists()
 
 
 class UnboundedEnv(gym.Env):

@@ -137,21 +137,6 @@ def test_temperature_rises_while_the_entropy_is_below_target_and_falls_while_abo
     assert step[0] > 0 and (n == 1 or step[1] < 0)
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_polyak_update_moves_the_target_a_fraction_tau_towards_the_online_network(script):
-    module = importlib.import_module(script)
-    online, target = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
-    torch.nn.init.constant_(online.weight, 1.0)
-    torch.nn.init.constant_(online.bias, 1.0)
-    torch.nn.init.constant_(target.weight, 0.0)
-    torch.nn.init.constant_(target.bias, 0.0)
-    module.polyak_update(online, target, 0.1)
-    module.polyak_update(online, target, 0.1)
-    for param, target_param in zip(online.parameters(), target.parameters()):
-        torch.testing.assert_close(target_param.detach(), torch.full_like(param, 0.19))  # 0.1, then 0.1 + 0.1 * 0.9
-        torch.testing.assert_close(param.detach(), torch.ones_like(param))  # the online network is left alone
-
-
 @pytest.mark.parametrize("script", ["laser_sac", "clas_sac"])
 def test_elbo_loss_is_minus_reconstruction_plus_the_weighted_kl(script):
     module = importlib.import_module(script)

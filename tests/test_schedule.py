@@ -3,6 +3,9 @@
 - F = G = 1, the default, gives the numbers the scripts gave before the flags existed: every logged
   scalar and every weight of a short run match values recorded from that code (tests/data/, written
   by `python tests/test_schedule.py` in a checkout of commit 698d38e, the last one without the flags).
+  That run is dual-arm-lift, whose reward is 0 under its first 120 steps' actions; beside it a toy-task run
+  (cooperative-bar, rewards never 0, every schedule flag given) matches values recorded from commit 75a8561,
+  the last one before the run plumbing moved to run_utils.py (`python tests/test_schedule.py --toy`).
 - Exact counts of environment steps and of critic, actor, temperature, target and latent-model
   updates for (F, G, N) = (7, 3, 1) and (3, 2, 2), against counts worked out by hand below.
 - A run resumed from a checkpoint taken between two scheduled updates, after SAC has begun, matches the
@@ -24,6 +27,7 @@ from helpers import scalars  # noqa: E402
 SCRIPTS = ("sac_single", "sac_fulldec", "sac_sharedq", "laser_sac", "clas_sac")
 LATENT = ("laser_sac", "clas_sac")  # warm-up with --warmup-steps; the others start with --learning-starts
 REFERENCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "default_schedule_reference.json")
+TOY_REFERENCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "toy_schedule_reference.json")
 # modules whose weights the reference records (a sum and a sum of squares per tensor)
 MODULES = ("actor", "policy", "qf1", "qf2", "qf1_target", "qf2_target", "model")
 
@@ -51,8 +55,8 @@ def tiny_args(script, tmp_path, **overrides):
     return module, module.Args(**fields)
 
 
-def final_checkpoint(run_dir):
-    path = os.path.join(run_dir, "checkpoints", "step_120.pt")
+def final_checkpoint(run_dir, step=120):
+    path = os.path.join(run_dir, "checkpoints", f"step_{step}.pt")
     return torch.load(path, weights_only=True)
 
 
@@ -83,12 +87,45 @@ def record_run(script, tmp_path):
     return {"scalars": scalars(run_dir), "weights": weight_summary(final_checkpoint(run_dir))}
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_default_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, script):
-    with open(REFERENCE) as f:
-        reference = json.load(f)[script]
-    now = record_run(script, tmp_path)
-    # every recorded key, and nothing else but the diagnostics logged since (which draw from their own stream)
+def toy_args(script, tmp_path):
+    """300 steps of the toy task (six 50-step episodes), small networks, learning (or SAC) from step 102, every
+    schedule flag given, so that later defaults do not change the run."""
+    module = importlib.import_module(script)
+    fields = dict(
+        env="cooperative-bar",
+        seed=1,
+        total_timesteps=300,
+        batch_size=32,
+        hidden_dim=16,
+        buffer_size=1000,
+        eval_frequency=100,
+        eval_episodes=2,
+        train_frequency=1,
+        gradient_steps=1,
+        policy_frequency=2,
+        target_network_frequency=3,
+        policy_lr=3e-4,
+        q_lr=3e-4,
+        save_model=True,
+        runs_dir=str(tmp_path / "runs"),
+    )
+    if script in LATENT:
+        fields.update(warmup_steps=101, model_hidden_dim=16, latent_regularizer="prior", actor_trains_decoders=False)
+    else:
+        fields.update(learning_starts=101)
+    return module, module.Args(**fields)
+
+
+def record_toy_run(script, tmp_path):
+    module, args = toy_args(script, tmp_path)
+    torch.set_num_threads(1)
+    run_dir = module.main(args)
+    logged = {tag: events for tag, events in scalars(run_dir).items() if not tag.startswith("diagnostics/")}
+    return {"scalars": logged, "weights": weight_summary(final_checkpoint(run_dir, 300))}
+
+
+def assert_matches(now, reference):
+    """Every recorded key, and nothing else but the diagnostics logged since (which draw from their own stream)."""
     assert {tag for tag in now["scalars"] if not tag.startswith("diagnostics/")} == set(reference["scalars"])
     # float32 kernels round differently on another CPU: on an AMD EPYC the recording (made on another machine)
     # was matched to 5e-5 relative in a logged loss and 3.2e-7 in a weight sum; starting the updates one step later
@@ -99,10 +136,25 @@ def test_default_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, 
     assert now["weights"].keys() == reference["weights"].keys()
     for key, values in reference["weights"].items():
         assert now["weights"][key] == pytest.approx(values, rel=1e-4, abs=1e-5), key
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_default_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, script):
+    with open(REFERENCE) as f:
+        reference = json.load(f)[script]
+    assert_matches(record_run(script, tmp_path), reference)
     # the comparison can fail: another seed's run differs from the recording
     other = tiny_args(script, tmp_path / "other", seed=2, save_model=True)
     other_weights = weight_summary(final_checkpoint(other[0].main(other[1])))
     assert any(other_weights[k] != pytest.approx(v, rel=1e-4, abs=1e-5) for k, v in reference["weights"].items())
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_toy_task_run_gives_the_numbers_recorded_before_the_plumbing_moved(tmp_path, script):
+    with open(TOY_REFERENCE) as f:
+        reference = json.load(f)[script]
+    assert all(v != 0 for _, v in reference["scalars"]["charts/episodic_return"])  # rewards the script must add up
+    assert_matches(record_toy_run(script, tmp_path), reference)
 
 
 def optimizer_steps(state):
@@ -187,13 +239,16 @@ def test_resume_between_scheduled_updates_matches_the_uninterrupted_run(tmp_path
 
 
 if __name__ == "__main__":
-    # Record the reference from the code this checkout holds: python tests/test_schedule.py [OUT.json]
+    # Record a reference from the code this checkout holds: python tests/test_schedule.py [--toy] [OUT.json]
     import tempfile
     from pathlib import Path
 
-    out = sys.argv[1] if len(sys.argv) > 1 else REFERENCE
+    toy = "--toy" in sys.argv
+    paths = [a for a in sys.argv[1:] if a != "--toy"]
+    out = paths[0] if paths else (TOY_REFERENCE if toy else REFERENCE)
+    record = record_toy_run if toy else record_run
     with tempfile.TemporaryDirectory() as tmp:
-        recorded = {script: record_run(script, Path(tmp) / script) for script in SCRIPTS}
+        recorded = {script: record(script, Path(tmp) / script) for script in SCRIPTS}
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
         json.dump(recorded, f, indent=1)
