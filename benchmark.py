@@ -27,6 +27,8 @@ from typing import Literal
 import tyro
 from tqdm import tqdm
 
+from results_io import ALGORITHMS
+
 REPO_DIR = os.path.dirname(os.path.abspath(__file__))
 # Set by the runner itself for every run: passing them in --extra would contradict the grid.
 RESERVED_FLAGS = ("--env", "--seed", "--runs-dir")
@@ -59,7 +61,7 @@ class Args:
     backend: Literal["local", "slurm"] = "local"
     """where the runs go: this machine's process pool, or one Slurm job per run through submitit"""
     scripts_dir: str = REPO_DIR
-    """the folder holding the algorithm scripts (this repository unless testing)"""
+    """the folder holding the algorithm scripts, results_io.ALGORITHMS (this repository unless testing)"""
     slurm_partition: str | None = None
     """Slurm partition (None: the cluster's default)"""
     slurm_time_min: int = 48 * 60
@@ -96,18 +98,6 @@ class Result:
         return self.status if self.returncode in (None, 0) else f"{self.status} (rc={self.returncode})"
 
 
-def available_algorithms(scripts_dir=REPO_DIR):
-    """Names of the algorithm scripts, sorted: top-level .py files that define a module-level ALGORITHM. The one list
-    of the algorithms: benchmark.py, evaluate.py, speed.py and the tests read it."""
-    names = []
-    for name in sorted(os.listdir(scripts_dir)):
-        if name.endswith(".py"):
-            with open(os.path.join(scripts_dir, name), encoding="utf-8", errors="replace") as f:
-                if re.search(r"^ALGORITHM\s*=", f.read(), re.MULTILINE):
-                    names.append(name[: -len(".py")])
-    return names
-
-
 def split_flags(text, where):
     try:
         flags = shlex.split(text)
@@ -127,15 +117,12 @@ def validate(args):
             raise SystemExit(f"benchmark.py: --{name} needs at least one value")
         if len(set(values)) != len(values):
             raise SystemExit(f"benchmark.py: --{name} repeats a value: {' '.join(map(str, values))}")
-    available = available_algorithms(args.scripts_dir)
     for algo in args.algos:
-        if algo not in available:
-            exists = os.path.exists(os.path.join(args.scripts_dir, f"{algo}.py"))
-            why = "is not an algorithm script (no ALGORITHM)" if exists else "does not exist"
-            raise SystemExit(
-                f"benchmark.py: unknown algorithm {algo!r}: {os.path.join(args.scripts_dir, algo + '.py')} {why}; "
-                f"available: {', '.join(available) or 'none'}"
-            )
+        script = os.path.join(args.scripts_dir, f"{algo}.py")
+        exists = os.path.exists(script)
+        if algo not in ALGORITHMS or not exists:
+            why = "is not an algorithm script (not in results_io.ALGORITHMS)" if exists else "does not exist"
+            raise SystemExit(f"benchmark.py: unknown algorithm {algo!r}: {script} {why}; available: {', '.join(ALGORITHMS)}")
     for env in args.envs:
         if "__" in env or not env:
             raise SystemExit(

@@ -20,7 +20,8 @@ All randomness (initial joints, pot placement, disturbance) is drawn from the en
 
 The robosuite side lives in robosuite_tasks.py (and its robosuite 1.5.2 workaround in robosuite_fix.py):
 the ids are registered here with string entry points, so robosuite and MuJoCo load only when `gym.make`
-builds a robosuite task, and `envs.RobosuiteTask`, `envs.PegInHole`, ... import it on first use.
+builds a robosuite task. robosuite_tasks.py imports this module, never the reverse: its classes
+(`RobosuiteTask`, `PegInHole`, ...) are `robosuite_tasks.X`.
 """
 
 from __future__ import annotations
@@ -170,15 +171,3 @@ for _task in TASK_IDS:
 for _id, _kwargs in {**STOCK_IDS, "robosuite-stock": {}}.items():
     if _id not in gym.registry:
         gym.register(id=_id, entry_point="robosuite_tasks:StockRobosuite", kwargs=_kwargs, max_episode_steps=HORIZON)
-
-# The names robosuite_tasks.py defines, reachable as envs.X without importing robosuite on `import envs`.
-_ROBOSUITE_NAMES = ("PegInHole", "AttachedTwoArmLift", "FourHandlePot", "FourArmLift", "RobosuiteTask", "StockRobosuite")
-
-
-def __getattr__(name: str):
-    """`envs.RobosuiteTask` and the other robosuite names: imports robosuite_tasks.py on first use (PEP 562)."""
-    if name not in _ROBOSUITE_NAMES:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import robosuite_tasks
-
-    return getattr(robosuite_tasks, name)

@@ -30,11 +30,8 @@ import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import envs  # noqa: E402
-from benchmark import available_algorithms  # noqa: E402
-from plot import atomic_path, atomic_write  # noqa: E402  (temporary file, then rename)
-from sac_single import episode_seed  # noqa: E402  (every script's episode_seed is this one, line for line)
-
-EVAL_STREAM = 1  # the scripts' episode_seed stream of their evaluation episodes
+from results_io import ALGORITHMS, atomic_path, atomic_write  # noqa: E402  (atomic: temporary file, then rename)
+from run_utils import EVAL_STREAM, episode_seed  # noqa: E402  (the scripts' episode seeds; their evaluation stream)
 
 
 @dataclass
@@ -93,10 +90,9 @@ def load(path, env_id=None):
     except Exception as error:
         raise ValueError(f"cannot read checkpoint {path!r}: {type(error).__name__}: {error}") from error
     algorithm = raw.get("algorithm") if isinstance(raw, dict) else None
-    algorithms = available_algorithms()
-    if algorithm not in algorithms:
+    if algorithm not in ALGORITHMS:
         raise ValueError(
-            f"{path!r} is not a checkpoint of this project (algorithm {algorithm!r}); valid: {', '.join(algorithms)}"
+            f"{path!r} is not a checkpoint of this project (algorithm {algorithm!r}); valid: {', '.join(ALGORITHMS)}"
         )
     module = importlib.import_module(algorithm)
     return module, module.load_checkpoint(path, env_id)

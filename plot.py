@@ -15,11 +15,9 @@ files (`--export-csv`'s output) is read instead of event files. Writes `{out}.pn
 and `{out}_summary.csv`, each atomically.
 """
 
-import contextlib
 import csv
 import io
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -31,7 +29,8 @@ import numpy as np
 import tyro
 from matplotlib.ticker import EngFormatter, MaxNLocator
 from scipy import stats
-from tensorboard.backend.event_processing import event_accumulator
+
+from results_io import atomic_write, has_event_file, read_scalars
 
 DDOF = 0  # population std over seeds, the convention of rl-baselines3-zoo's tables
 
@@ -128,18 +127,6 @@ def parse_run_name(name):
         return None
     exp_name = "__".join(parts[1:-2])  # env ids have no "__", so anything extra belongs to exp_name
     return (parts[0], exp_name, int(parts[-2])) if exp_name else None
-
-
-def has_event_file(path):
-    return any(name.startswith("events.out.tfevents") for name in os.listdir(path))
-
-
-def read_scalars(path):
-    """{tag: [ScalarEvent(wall_time, step, value), ...] in logged order} of one run directory, read by TensorBoard's
-    own reader, which applies the purges a resumed run asks for. The tools and the tests read runs with it."""
-    accumulator = event_accumulator.EventAccumulator(path, size_guidance={event_accumulator.SCALARS: 0})
-    accumulator.Reload()
-    return {tag: accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]}
 
 
 def series(events):
@@ -488,33 +475,6 @@ def format_csv(rows):
     writer.writeheader()
     writer.writerows(rows)
     return buffer.getvalue()
-
-
-@contextlib.contextmanager
-def atomic_path(path, suffix=".tmp"):
-    """A temporary file's path next to `path`, renamed onto `path` when the block ends (removed if it raises), so a
-    reader never sees half a file. `suffix`: for writers that pick the format from the name (OpenCV's video)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=suffix)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a figure is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write(path, data):
-    """Write `data` (text, bytes, or a function of the open binary file) to `path` atomically (atomic_path)."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        if callable(data):
-            data(f)
-        else:
-            f.write(data.encode() if isinstance(data, str) else data)
 
 
 def parse_hlines(texts):

@@ -5,18 +5,21 @@
     python speed.py --tables update --updates 400
 
 (a) `env`: env steps/s of each task (lean step, robosuite's step, raw physics). (b) `update`: sac_single.py's SAC
-update, built from its own loss functions, against the plain CleanRL-style update it replaced. (c) `train`: training
-steps/s of every algorithm script's own `main`, and its FLOP per update step. Variants are interleaved and summarised by
-their median: compare ratios within one run, never numbers across runs.
+update (the skeleton every algorithm script repeats), timed in the script's own `main` on a stand-in env with
+dual-arm-lift's spaces: the update's time, torch.compile of its networks, its twin critics batched, a profile and the
+FLOP bound. (c) `train`: training steps/s of every algorithm script's own `main`, and its FLOP per update step.
+Variants are interleaved and summarised by their median: compare ratios within one run, never numbers across runs.
 """
 
+import contextlib
 import copy
+import importlib
 import os
 import tempfile
 import time
 from dataclasses import dataclass, replace
-from types import SimpleNamespace
 from typing import Literal
+from unittest import mock
 
 os.environ.setdefault("TQDM_DISABLE", "1")  # the scripts' progress bars; read when tqdm is imported
 
@@ -26,16 +29,13 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import torch.optim as optim
 import tyro
 from torch.utils.flop_counter import FlopCounterMode
 
 import envs
 import sac_single
-from benchmark import available_algorithms
-from plot import read_scalars
+from results_io import ALGORITHMS, read_scalars
 
-ALGORITHMS = tuple(available_algorithms())  # the scripts that define a module-level ALGORITHM
 TABLES = ("env", "update", "train")
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 
@@ -43,7 +43,7 @@ MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 @dataclass
 class Args:
     quick: bool = False
-    """fewer and shorter repetitions: env 3 x 100 steps, 60 updates, 300 training steps, no torch.compile row"""
+    """fewer and shorter repetitions: env 3 x 100 steps, 60 update rounds, 300 training steps, no torch.compile row"""
     tables: tuple[Literal["env", "update", "train"], ...] = TABLES
     """which tables to measure"""
     tasks: tuple[str, ...] = envs.TASK_IDS
@@ -53,7 +53,8 @@ class Args:
     env_blocks: int | None = None
     """env table: blocks, the median is reported (None: 5, --quick 3)"""
     updates: int | None = None
-    """update table: rounds; each round runs every variant for 2 env steps' updates (None: 200, --quick 60)"""
+    """update table: rounds of each variant, 2 env steps each, over 4 runs of sac_single.py's main (None: 200,
+    --quick 60)"""
     train_steps: int | None = None
     """train table: steps timed after learning starts, per script (None: 1500, --quick 300)"""
     num_envs: tuple[int, ...] = (1,)
@@ -149,133 +150,103 @@ def env_table(args):
 
 
 # (b) the SAC update ------------------------------------------------------------------------------
-# The lean update is sac_single.py's own loss functions in its loop's order (the loop is main's, so it is written out
-# here). The plain variants are a frozen baseline: the update as sac_single.py had it at commit c5e057a8c26f, just
-# before the lean update landed (d2b33381a217): CleanRL's checked Normal, trainable critics in the actor step, a second
-# actor pass for the temperature loss, for-loop Adam.
+# sac_single.py's update, timed in its own `main`: short runs on a stand-in env with dual-arm-lift's spaces, whose step
+# costs microseconds and records when it is called. The time from one of its steps to the next is the script's loop:
+# storing the transition, the step's update, choosing the next action.
+
+UPDATE_TASK = "dual-arm-lift"  # the update table's sizes: obs 49, action 14
+UPDATE_BLOCKS = 4  # runs per variant, the variants' runs interleaved
+UPDATE_WARMUP = 5  # untimed rounds of updates at the start of each run (first calls, torch.compile's compilation)
+UPDATE_LEARNING_STARTS = 300  # random-action steps before a run's first update
 
 
-def validated_get_action(actor, x):
-    """sac_single.Actor.get_action as CleanRL writes it: torch's default argument checks in Normal (frozen baseline)."""
-    mean, log_std = actor(x)
-    std = log_std.exp()
-    normal = torch.distributions.Normal(mean, std, validate_args=True)
-    x_t = normal.rsample()
-    y_t = torch.tanh(x_t)
-    action = y_t * actor.action_scale + actor.action_bias
-    log_prob = normal.log_prob(x_t) - torch.log(actor.action_scale * (1 - y_t.pow(2)) + 1e-6)
-    log_prob = log_prob.sum(1, keepdim=True)
-    mean = torch.tanh(mean) * actor.action_scale + actor.action_bias
-    return action, log_prob, mean
+class StandIn(gym.Env):
+    """A task's observation and action spaces with nothing behind them: a step costs microseconds and returns a
+    standard normal observation, reward 0, never done (the registration's time limit truncates). A run of a
+    script's `main` on it is the script's own loop, acting and update. It records the time of each of its steps
+    (`times`), and calls `StandIn.hook(number of steps so far)` at each step when one is set."""
+
+    metadata = {"render_modes": []}
+    hook = None
+    last = None  # the newest instance: `main` builds its environment itself
+
+    def __init__(self, obs_dim, act_dim):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
+        self.times = []
+        StandIn.last = self
+
+    def _observe(self):
+        return self.np_random.standard_normal(self.observation_space.shape).astype(np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self._observe(), {}
+
+    def step(self, action):
+        self.times.append(time.perf_counter())
+        if StandIn.hook is not None:
+            StandIn.hook(len(self.times))
+        return self._observe(), 0.0, False, False, {}
 
 
-def make_learner(env, seed=1, fused=True, hidden_dim=256, buffer_size=10_000):
-    """sac_single.py's networks, optimizers and temperature for `env`'s sizes, and a buffer of random
-    transitions; the same seed gives identical learners."""
-    torch.manual_seed(seed)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = sac_single.Actor(env, hidden_dim)
-    qf1, qf2 = sac_single.SoftQNetwork(env, hidden_dim), sac_single.SoftQNetwork(env, hidden_dim)
-    qf1_target, qf2_target = copy.deepcopy(qf1), copy.deepcopy(qf2)
-    log_alpha = torch.zeros(1, requires_grad=True)
-    rb = sac_single.ReplayBuffer(buffer_size, obs_dim, act_dim, "cpu")
-    for name in ("observations", "next_observations", "rewards"):
-        getattr(rb, name).normal_()
-    rb.actions.uniform_(-1, 1)
-    rb.pos, rb.full = 0, True
-    return SimpleNamespace(
-        actor=actor,
-        qf1=qf1,
-        qf2=qf2,
-        qf1_target=qf1_target,
-        qf2_target=qf2_target,
-        rb=rb,
-        q_optimizer=optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=3e-4, fused=fused),
-        actor_optimizer=optim.Adam(list(actor.parameters()), lr=3e-4, fused=fused),
-        a_optimizer=optim.Adam([log_alpha], lr=3e-4, fused=fused),
-        log_alpha=log_alpha,
-        alpha=log_alpha.exp().detach(),
-        target_entropy=-float(act_dim),
-    )
+def stand_in_id(obs_dim, act_dim):
+    """The gymnasium id of a StandIn of these sizes, with the tasks' 500-step time limit (registered on first use)."""
+    env_id = f"speed-stand-in-{obs_dim}x{act_dim}"
+    if env_id not in gym.registry:
+        kwargs = {"obs_dim": obs_dim, "act_dim": act_dim}
+        gym.register(id=env_id, entry_point=StandIn, kwargs=kwargs, max_episode_steps=envs.HORIZON)
+    return env_id
 
 
-def sac_update(
-    learner,
-    global_step,
-    freeze_critics=True,
-    reuse_log_pi=True,
-    validate_args=False,
-    batch_size=256,
-    gamma=0.99,
-    tau=0.005,
-    policy_frequency=2,
-):
-    """One step's update of sac_single.py: its loss functions, called in its loop's order.
+@contextlib.contextmanager
+def compiled_networks(module):
+    """While the block runs, every Actor and SoftQNetwork that `module` builds is compiled (nn.Module.compile)."""
 
-    The defaults are the scripts' update; `freeze_critics=False, reuse_log_pi=False,
-    validate_args=True` and a learner with `fused=False` give the plain, CleanRL-style update
-    they replaced (the frozen baseline above). Returns the last losses and the log-probs the
-    temperature loss used.
-    """
-    L = learner
-    get_action = validated_get_action if validate_args else sac_single.Actor.get_action
-    data = L.rb.sample(batch_size)
-    with torch.no_grad():
-        next_state_actions, next_state_log_pi, _ = get_action(L.actor, data.next_observations)
-        qf1_next_target = L.qf1_target(data.next_observations, next_state_actions)
-        qf2_next_target = L.qf2_target(data.next_observations, next_state_actions)
-        next_q_value = sac_single.soft_bellman_target(
-            data.rewards, data.terminations, qf1_next_target, qf2_next_target, next_state_log_pi, L.alpha, gamma
-        )
+    def compiled(network):
+        class Compiled(network):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, **kwargs)
+                self.compile()
 
-    qf1_a_values = L.qf1(data.observations, data.actions).view(-1)
-    qf2_a_values = L.qf2(data.observations, data.actions).view(-1)
-    qf1_loss, qf2_loss = sac_single.critic_losses(qf1_a_values, qf2_a_values, next_q_value)
-    qf_loss = qf1_loss + qf2_loss
-    L.q_optimizer.zero_grad()
-    qf_loss.backward()
-    L.q_optimizer.step()
+        return Compiled
 
-    out = {"qf_loss": qf_loss.detach()}
-    if global_step % policy_frequency == 0:
-        if freeze_critics:
-            L.qf1.requires_grad_(False)
-            L.qf2.requires_grad_(False)
-        for _ in range(policy_frequency):
-            pi, log_pi, _ = get_action(L.actor, data.observations)
-            actor_loss = sac_single.policy_loss(log_pi, L.qf1(data.observations, pi), L.qf2(data.observations, pi), L.alpha)
-            L.actor_optimizer.zero_grad()
-            actor_loss.backward()
-            L.actor_optimizer.step()
-
-            if not reuse_log_pi:  # CleanRL: a second forward pass of the updated actor
-                with torch.no_grad():
-                    _, log_pi, _ = get_action(L.actor, data.observations)
-            alpha_loss = sac_single.temperature_loss(L.log_alpha, log_pi, L.target_entropy)
-            L.a_optimizer.zero_grad()
-            alpha_loss.backward()
-            L.a_optimizer.step()
-            L.alpha = L.log_alpha.exp().detach()
-        if freeze_critics:
-            L.qf1.requires_grad_(True)
-            L.qf2.requires_grad_(True)
-        out.update(actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(), alpha_log_pi=log_pi.detach())
-
-    sac_single.polyak_update(L.qf1, L.qf1_target, tau)
-    sac_single.polyak_update(L.qf2, L.qf2_target, tau)
-    return out
+    with (
+        mock.patch.object(module, "Actor", compiled(module.Actor)),
+        mock.patch.object(module, "SoftQNetwork", compiled(module.SoftQNetwork)),
+    ):
+        yield
 
 
-PLAIN = dict(fused=False, freeze_critics=False, reuse_log_pi=False, validate_args=True)
-LEAN = dict(fused=True, freeze_critics=True, reuse_log_pi=True, validate_args=False)
-VARIANTS = {  # name: settings; every variant is the plain update with the listed changes
-    "plain (CleanRL-style)": PLAIN,
-    "+ no Normal argument checks": {**PLAIN, "validate_args": False},
-    "+ frozen critics in the actor step": {**PLAIN, "freeze_critics": True},
-    "+ temperature on the actor step's log-prob": {**PLAIN, "reuse_log_pi": True},
-    "+ fused Adam": {**PLAIN, "fused": True},
-    "lean: all four (the scripts' update)": LEAN,
-}
+def round_times(env_id, args, runs_dir, rounds, warmup=UPDATE_WARMUP, profiler=None, **overrides):
+    """(seconds of each of `rounds` rounds, seconds of the `warmup` rounds before them) of a run of sac_single.main on
+    the stand-in `env_id`, with its defaults (one update per step, batch 256, 256x256 networks) unless `overrides`.
+    A round is --policy-frequency steps: each step's critic update, then the actor and temperature updates at the
+    last one. The timed rounds follow `warmup` rounds of updates; `profiler` (torch.profiler) records them alone."""
+    frequency, starts = sac_single.Args.policy_frequency, UPDATE_LEARNING_STARTS
+    first = starts + 1 + warmup * frequency  # the step after which the first timed round's first update runs
+    total = first + rounds * frequency  # the last round ends at this step (its own update is not timed)
+    module, run = run_args("sac_single", args, runs_dir, total, starts, env=env_id, **overrides)
+
+    def hook(steps):
+        if steps == first:
+            profiler.start()
+        elif steps == total:
+            profiler.stop()
+
+    StandIn.hook = None if profiler is None else hook
+    try:
+        module.main(run)
+    finally:
+        StandIn.hook = None
+    times = StandIn.last.times  # times[k - 1]: when step k began; step k's update runs before step k + 1
+    timed = [times[k + frequency - 1] - times[k - 1] for k in range(first, total, frequency)]
+    return timed, times[first - 1] - times[starts]
+
+
+def critic_loss(q_values, target):
+    """sac_single.py's critic loss of a (2, batch, 1) pair of Q-value columns."""
+    return sum(sac_single.critic_losses(q_values[0].view(-1), q_values[1].view(-1), target))
 
 
 class VmapCritics:
@@ -307,11 +278,6 @@ class StackedCritics(nn.Module):
         return h  # (2, batch, 1)
 
 
-def critic_loss(q_values, target):
-    """sac_single.py's critic loss of a (2, batch, 1) pair of Q-value columns."""
-    return sum(sac_single.critic_losses(q_values[0].view(-1), q_values[1].view(-1), target))
-
-
 def timed_rounds(functions, rounds, warmup=3):
     """Median seconds of each function, the functions called in turn each round."""
     times = {name: [] for name in functions}
@@ -325,116 +291,138 @@ def timed_rounds(functions, rounds, warmup=3):
 
 
 def update_table(args):
-    env = gym.make("dual-arm-lift")
-    policy_frequency, out = 2, []
-    learners = {name: make_learner(env, args.seed, fused=settings["fused"]) for name, settings in VARIANTS.items()}
-
-    def cycle(name, settings):
-        flags = {k: v for k, v in settings.items() if k != "fused"}
-        return lambda: [sac_update(learners[name], step, **flags) for step in range(policy_frequency)]
-
-    functions = {name: cycle(name, settings) for name, settings in VARIANTS.items()}
+    task = gym.make(UPDATE_TASK)
+    obs_dim, act_dim = task.observation_space.shape[0], task.action_space.shape[0]
+    task.close()
+    env_id, frequency, defaults = stand_in_id(obs_dim, act_dim), sac_single.Args.policy_frequency, sac_single.Args
+    acting, scripts, compiled = (
+        "the loop and acting, no update (`--train-frequency 1000000000`)",
+        "the loop, acting and the update (the scripts)",
+        "the same, the networks under torch.compile",
+    )
+    variants = {acting: (contextlib.nullcontext, {"train_frequency": 10**9}), scripts: (contextlib.nullcontext, {})}
     if args.compile:
-        learners["lean + torch.compile of the networks"] = compiled = make_learner(env, args.seed)
-        for module in (compiled.actor, compiled.qf1, compiled.qf2, compiled.qf1_target, compiled.qf2_target):
-            module.compile()
-        start = time.perf_counter()
-        functions["lean + torch.compile of the networks"] = cycle("lean + torch.compile of the networks", LEAN)
-        for _ in range(3):
-            functions["lean + torch.compile of the networks"]()
-        compile_s = time.perf_counter() - start
-    medians = timed_rounds(functions, args.updates)
-    plain = medians["plain (CleanRL-style)"]
-    rows = [[name, f"{t / policy_frequency * 1e3:.2f}", f"{t * 1e3:.2f}", f"{plain / t:.2f}x"] for name, t in medians.items()]
-    out.append(
-        f"Median of {args.updates} rounds; one round = {policy_frequency} env steps' updates (a critic step each, "
-        f"then {policy_frequency} actor and temperature steps), obs {env.observation_space.shape[0]}, "
-        f"action {env.action_space.shape[0]}, batch 256, hidden 256, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} thread(s).\n"
-    )
-    out.append(markdown(["update", "ms per env step", f"ms per {policy_frequency} steps", "speed-up vs plain"], rows))
-    if args.compile:
-        out.append(f"\ntorch.compile: first {3} rounds (compilation) took {compile_s:.1f} s.")
-
-    # the twin critics as one batched module: the critic step's forward and backward alone
-    learner = learners["lean: all four (the scripts' update)"]
-    qf1, qf2 = copy.deepcopy(learner.qf1), copy.deepcopy(learner.qf2)
-    vmapped, stacked = VmapCritics(qf1, qf2), StackedCritics(qf1, qf2)
-    data = learner.rb.sample(256)
-    target = data.rewards.flatten()
-    obs, actions = data.observations, data.actions
-    critic_functions = {
-        "two SoftQNetworks (the scripts)": lambda: critic_loss(
-            torch.stack([qf1(obs, actions), qf2(obs, actions)]), target
-        ).backward(),
-        "vmapped, stacked parameters (torch.func)": lambda: critic_loss(vmapped(obs, actions), target).backward(),
-        "stacked weights, batched matmul (baddbmm)": lambda: critic_loss(stacked(obs, actions), target).backward(),
-    }
-    medians = timed_rounds(critic_functions, 3 * args.updates)
-    separate = medians["two SoftQNetworks (the scripts)"]
-    out.append(
-        "\nThe twin critics batched into one module: the critic loss's forward and backward alone, "
-        f"median of {3 * args.updates} rounds.\n"
-    )
-    out.append(
-        markdown(
-            ["critics", "ms", "speed-up vs two modules"],
-            [[name, f"{t * 1e3:.3f}", f"{separate / t:.2f}x"] for name, t in medians.items()],
+        variants[compiled] = (lambda: compiled_networks(sac_single), {})
+    per_block = -(-args.updates // UPDATE_BLOCKS)
+    times, warmups = {name: [] for name in variants}, {name: [] for name in variants}
+    out = []
+    with tempfile.TemporaryDirectory() as runs_dir:
+        for _ in range(UPDATE_BLOCKS):
+            for name, (context, overrides) in variants.items():
+                with context():
+                    timed, warmup = round_times(env_id, args, runs_dir, per_block, **overrides)
+                times[name] += timed
+                warmups[name].append(warmup)
+        medians = {name: float(np.median(t)) for name, t in times.items()}
+        update = {name: medians[name] - medians[acting] for name in variants if name != acting}
+        rows = [
+            [
+                name,
+                f"{t / frequency * 1e3:.2f}",
+                f"{t * 1e3:.2f}",
+                "" if name == acting else f"{update[name] / frequency * 1e3:.2f}",
+                "" if name == acting else f"{update[scripts] / update[name]:.2f}x",
+            ]
+            for name, t in medians.items()
+        ]
+        out.append(
+            f"sac_single.py's own `main` on a stand-in env with {UPDATE_TASK}'s spaces (obs {obs_dim}, action {act_dim}; "
+            f"a step costs microseconds), its defaults: batch {defaults.batch_size}, hidden {defaults.hidden_dim}, one "
+            f"update per step. Median of {UPDATE_BLOCKS * per_block} rounds ({UPDATE_BLOCKS} runs of each variant, "
+            f"interleaved, each after {UPDATE_WARMUP} untimed rounds of updates); one round = {frequency} env steps: "
+            f"a critic update at each, then {frequency} actor and temperature updates. The update's time is the "
+            f"round's minus that of the loop without updates. torch {torch.__version__}, "
+            f"{torch.get_num_threads()} thread(s).\n"
         )
-    )
-
-    out.append(
-        "\n"
-        + profile(
-            learner,
-            functions["lean: all four (the scripts' update)"],
-            max(10, args.updates // 4),
-            policy_frequency,
-            args.profile_rows,
+        out.append(
+            markdown(
+                [
+                    "sac_single.py's main, on the stand-in",
+                    "ms per env step",
+                    f"ms per {frequency} steps",
+                    "the update, ms per env step",
+                    "speed-up vs the scripts' update",
+                ],
+                rows,
+            )
         )
-    )
-    env.close()
+        if args.compile:
+            out.append(
+                f"\ntorch.compile: the {UPDATE_WARMUP} untimed rounds of its first run (compilation) took "
+                f"{warmups[compiled][0]:.1f} s, {warmups[scripts][0]:.1f} s without it."
+            )
+
+        # the twin critics as one batched module: the critic step's forward and backward alone
+        torch.manual_seed(args.seed)
+        space = StandIn(obs_dim, act_dim)
+        qf1, qf2 = sac_single.SoftQNetwork(space, defaults.hidden_dim), sac_single.SoftQNetwork(space, defaults.hidden_dim)
+        vmapped, stacked = VmapCritics(qf1, qf2), StackedCritics(qf1, qf2)
+        obs, actions = torch.randn(defaults.batch_size, obs_dim), torch.rand(defaults.batch_size, act_dim) * 2 - 1
+        target = torch.randn(defaults.batch_size)
+        critic_functions = {
+            "two SoftQNetworks (the scripts)": lambda: critic_loss(
+                torch.stack([qf1(obs, actions), qf2(obs, actions)]), target
+            ).backward(),
+            "vmapped, stacked parameters (torch.func)": lambda: critic_loss(vmapped(obs, actions), target).backward(),
+            "stacked weights, batched matmul (baddbmm)": lambda: critic_loss(stacked(obs, actions), target).backward(),
+        }
+        medians = timed_rounds(critic_functions, 3 * args.updates)
+        separate = medians["two SoftQNetworks (the scripts)"]
+        out.append(
+            "\nThe twin critics batched into one module: the critic loss's forward and backward alone, "
+            f"median of {3 * args.updates} rounds.\n"
+        )
+        out.append(
+            markdown(
+                ["critics", "ms", "speed-up vs two modules"],
+                [[name, f"{t * 1e3:.3f}", f"{separate / t:.2f}x"] for name, t in medians.items()],
+            )
+        )
+        out.append("\n" + profile(env_id, args, runs_dir, max(10, args.updates // 4), args.profile_rows))
     return "\n".join(out)
 
 
-def profile(learner, cycle, rounds, policy_frequency, rows):
-    """Where the lean update's time goes (torch.profiler), and its FLOP bound."""
-    with FlopCounterMode(display=False) as flops:
-        cycle()
-    flops_per_step = flops.get_total_flops() / policy_frequency
+def profile(env_id, args, runs_dir, rounds, rows):
+    """Where the time of sac_single.py's training step goes (torch.profiler, its main on the stand-in), and its
+    FLOP bound."""
+    frequency = sac_single.Args.policy_frequency
+    # the arithmetic of a step of the script's own main, its update and the action: counted exactly over updates 11-30
+    # (no logging step among them), so a few suffice
+    flops_per_step = flops_per_update_step("sac_single", args, runs_dir, starts=10, steps=10, env=env_id)
     a, b = torch.randn(256, 256), torch.randn(256, 256)
     sgemm_s = timed_rounds({"mm": lambda: [torch.mm(a, b) for _ in range(20)]}, 50)["mm"] / 20
     sgemm_rate = 2 * 256**3 / sgemm_s
 
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-        start = time.perf_counter()
-        for _ in range(rounds):
-            cycle()
-        wall = time.perf_counter() - start
+    prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+    timed, _ = round_times(env_id, args, runs_dir, rounds, profiler=prof)  # started and stopped around the timed rounds
+    wall = sum(timed)
     events = prof.key_averages()
     ops = [e for e in events if e.key.startswith("aten::")]
     total_ops = sum(e.self_cpu_time_total for e in ops) / 1e6
     matmul = sum(e.self_cpu_time_total for e in ops if e.key in MATMUL_OPS) / 1e6
     adam = sum(e.self_cpu_time_total for e in ops if "adam" in e.key) / 1e6
-    steps = rounds * policy_frequency
+    steps = rounds * frequency
     parts = [
         ("matmuls (mm, addmm)", matmul),
         ("Adam (fused kernel)", adam),
         ("other tensor ops (elementwise, reductions, copies, indexing)", total_ops - matmul - adam),
-        ("outside tensor ops (Python, autograd engine, dispatch, profiler overhead)", wall - total_ops),
+        (
+            "outside tensor ops (Python: the loop and the update, autograd engine, dispatch, profiler overhead)",
+            wall - total_ops,
+        ),
     ]
     table = markdown(
-        ["where the lean update's time goes", "ms per env step", "share"],
+        ["where a training step's time goes", "ms per env step", "share"],
         [[name, f"{s / steps * 1e3:.2f}", f"{s / wall:.0%}"] for name, s in parts]
         + [["total (under the profiler)", f"{wall / steps * 1e3:.2f}", "100%"]],
     )
     top = events.table(sort_by="self_cpu_time_total", row_limit=rows, max_name_column_width=40)
     return (
-        f"Profile of {rounds} rounds of the lean update (torch.profiler, CPU; times inflated by the profiler):\n\n"
-        f"{table}\n\nFLOP bound: the lean update does {flops_per_step / 1e6:.0f} MFLOP of matmuls per env step "
-        f"(torch.utils.flop_counter); at the {sgemm_rate / 1e9:.0f} GFLOP/s of a 256x256x256 sgemm timed now on "
-        f"this core that is {flops_per_step / sgemm_rate * 1e3:.2f} ms per env step.\n\n"
-        f"Top ops by self time:\n\n```\n{top}```"
+        f"Profile of {rounds} rounds of sac_single.py's main on the stand-in (torch.profiler, CPU; times inflated by "
+        f"the profiler; the stand-in's step is part of the loop):\n\n{table}\n\nFLOP bound: a step with its update does "
+        f"{flops_per_step / 1e6:.0f} MFLOP of matmuls (torch.utils.flop_counter in the script's main, choosing the "
+        f"action included); at the {sgemm_rate / 1e9:.0f} GFLOP/s of a 256x256x256 sgemm timed now on this core that "
+        f"is {flops_per_step / sgemm_rate * 1e3:.2f} ms per env step.\n\nTop ops by self time:\n\n```\n{top}```"
     )
 
 
@@ -453,20 +441,21 @@ BENCHMARK_SCHEDULE = dict(
 
 
 def run_args(algorithm, args, runs_dir, total, learning_starts, **overrides):
-    """Args of a --train-task run of `algorithm`, evaluation off, learning (LASER, CLAS: SAC) after `learning_starts`."""
-    module = __import__(algorithm)
+    """(module, Args) of a run of `algorithm` on --train-task (or `overrides`' env), evaluation off, learning (LASER,
+    CLAS: SAC) after `learning_starts`."""
+    module = importlib.import_module(algorithm)
     starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
-    return module, module.Args(
-        env=args.train_task,
-        seed=args.seed,
-        total_timesteps=total,
-        buffer_size=total + 1,
-        eval_frequency=0,
-        runs_dir=runs_dir,
-        torch_threads=args.torch_threads,
-        **{starts: learning_starts},
-        **overrides,
-    )
+    fields = {
+        "env": args.train_task,
+        "seed": args.seed,
+        "total_timesteps": total,
+        "buffer_size": total + 1,
+        "eval_frequency": 0,
+        "runs_dir": runs_dir,
+        "torch_threads": args.torch_threads,
+        starts: learning_starts,
+    }
+    return module, module.Args(**(fields | overrides))
 
 
 def training_sps(algorithm, args, runs_dir, **overrides):
@@ -480,13 +469,13 @@ def training_sps(algorithm, args, runs_dir, **overrides):
     return (total - first) / (wall[total] - wall[first])
 
 
-def flops_per_update_step(algorithm, args, runs_dir, starts=300, steps=100):
+def flops_per_update_step(algorithm, args, runs_dir, starts=300, steps=100, **overrides):
     """Arithmetic (FLOP, torch.utils.flop_counter) of one environment step with one update (F = G = 1, the
     scripts' own code): the difference between runs of `starts` + `steps` and `starts` + 2 `steps` steps,
     over `steps`. It includes choosing the action (a batch of one: under 1% of the update)."""
     counts = []
     for total in (starts + steps, starts + 2 * steps):
-        module, run = run_args(algorithm, args, runs_dir, total, starts)
+        module, run = run_args(algorithm, args, runs_dir, total, starts, **overrides)
         with FlopCounterMode(display=False) as flops:
             module.main(run)
         counts.append(flops.get_total_flops())

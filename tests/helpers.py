@@ -7,7 +7,26 @@ import numpy as np
 import torch
 
 import envs
-from plot import read_scalars
+from results_io import read_scalars
+
+# What every SAC script logs (CleanRL's keys), and what the scripts with a latent action model add (diagnostics/*
+# and eval/* come on top, and are tested where they are logged)
+SAC_KEYS = frozenset(
+    {
+        "charts/episodic_return",
+        "charts/episodic_length",
+        "charts/SPS",
+        "losses/qf1_values",
+        "losses/qf2_values",
+        "losses/qf1_loss",
+        "losses/qf2_loss",
+        "losses/qf_loss",
+        "losses/actor_loss",
+        "losses/alpha",
+        "losses/alpha_loss",
+    }
+)
+LATENT_KEYS = SAC_KEYS | {"losses/elbo", "losses/reconstruction", "losses/reconstruction_mse", "losses/kl"}
 
 # a made-up three-agent layout with unequal parts: o_1 = obs[0:5], o_2 = obs[5:9], o_3 = obs[9:15],
 # o_c = obs[15:18]; u_1 = act[0:3], u_2 = act[3:5], u_3 = act[5:9]
@@ -87,7 +106,7 @@ def write(path, payload):
 
 
 def scalars(run_dir, without=("charts/SPS",)):
-    """{tag: [(step, value), ...]} as TensorBoard reads the run directory (purges included; plot.read_scalars)."""
+    """{tag: [(step, value), ...]} as TensorBoard reads the run directory (purges included; results_io.read_scalars)."""
     return {
         tag: [(event.step, event.value) for event in events]
         for tag, events in read_scalars(run_dir).items()

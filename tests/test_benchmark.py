@@ -5,6 +5,7 @@ pytest tests/test_benchmark.py
 
 import ctypes
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -17,11 +18,13 @@ import tyro
 
 import benchmark
 import plot
+import results_io
 from helpers import scalars
 
 TINY = "--total-timesteps 300 --learning-starts 100 --eval-frequency 0 --batch-size 32 --hidden-dim 32 --buffer-size 1000"
 
-# A stand-in algorithm script: records how it was called, then sleeps or exits with a given code.
+# A stand-in for an algorithm script (named after one of results_io.ALGORITHMS, in a --scripts-dir of its own): records
+# how it was called, then sleeps or exits with a given code.
 FAKE_SCRIPT = """ALGORITHM = "{name}"
 import os, sys, time
 args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
@@ -39,10 +42,9 @@ def read(path):
         return f.read()
 
 
-def fake_scripts(folder, sleep=0, code=0, names=("algo_a", "algo_b")):
+def fake_scripts(folder, sleep=0, code=0, names=("sac_single", "clas_sac")):
     for name in names:
         (folder / f"{name}.py").write_text(FAKE_SCRIPT.format(name=name, sleep=sleep, code=code))
-    (folder / "helpers.py").write_text("X = 1\n")  # a .py file that is not an algorithm script
     return str(folder)
 
 
@@ -50,18 +52,18 @@ def test_dry_run_prints_exactly_the_commands_in_algo_env_seed_order(tmp_path, ca
     scripts = fake_scripts(tmp_path)
     runs = str(tmp_path / "runs")
     args = benchmark.Args(
-        algos=("algo_b", "algo_a"),
+        algos=("clas_sac", "sac_single"),
         envs=("four-arm-lift", "dual-arm-lift"),
         seeds=(2, 1),
         extra="--total-timesteps 1000 --learning-starts 100",
-        algo_extra=("algo_a=--note 'two words'",),
+        algo_extra=("sac_single=--note 'two words'",),
         runs_dir=runs,
         scripts_dir=scripts,
         dry_run=True,
     )
 
     def command(algo, env, seed):
-        extra = ["--note", "two words"] if algo == "algo_a" else []
+        extra = ["--note", "two words"] if algo == "sac_single" else []
         return [
             sys.executable,
             os.path.join(scripts, f"{algo}.py"),
@@ -78,7 +80,9 @@ def test_dry_run_prints_exactly_the_commands_in_algo_env_seed_order(tmp_path, ca
             *extra,
         ]
 
-    expected = [command(a, e, s) for a in ("algo_b", "algo_a") for e in ("four-arm-lift", "dual-arm-lift") for s in ("2", "1")]
+    expected = [
+        command(a, e, s) for a in ("clas_sac", "sac_single") for e in ("four-arm-lift", "dual-arm-lift") for s in ("2", "1")
+    ]
     assert benchmark.build_commands(args) == expected
     assert benchmark.main(args) == 0
     assert capsys.readouterr().out.splitlines() == [shlex.join(c) for c in expected]
@@ -132,7 +136,19 @@ def test_cli_takes_extra_flags_written_with_equals():
     assert benchmark.build_commands(args)[0][-6:] == ["--total-timesteps", "300", "--learning-starts", "100", "--gamma", "0.9"]
 
 
-def test_unknown_algorithm_is_a_clear_error_listing_the_available_ones():
+def test_the_list_of_algorithms_is_the_scripts_that_define_algorithm_as_their_own_name():
+    defined = {}
+    for name in sorted(os.listdir(benchmark.REPO_DIR)):
+        if name.endswith(".py"):
+            with open(os.path.join(benchmark.REPO_DIR, name), encoding="utf-8") as f:
+                match = re.search(r"^ALGORITHM\s*=\s*(.+)$", f.read(), re.MULTILINE)
+            if match:
+                defined[name[: -len(".py")]] = match.group(1)
+    assert results_io.ALGORITHMS == tuple(sorted(defined))  # sorted: the order the tools list them in
+    assert all(value == f'"{name}"' for name, value in defined.items()), defined
+
+
+def test_unknown_algorithm_is_a_clear_error_listing_the_available_ones(tmp_path):
     with pytest.raises(SystemExit, match="unknown algorithm 'no_such_algo'") as error:
         benchmark.build_commands(benchmark.Args(algos=("no_such_algo",), envs=("Pendulum-v1",)))
     assert "does not exist" in str(error.value)
@@ -140,6 +156,8 @@ def test_unknown_algorithm_is_a_clear_error_listing_the_available_ones():
     assert "envs" not in str(error.value).split("available:")[1]  # a module, not an algorithm
     with pytest.raises(SystemExit, match="'envs'.*is not an algorithm script"):
         benchmark.build_commands(benchmark.Args(algos=("envs",), envs=("Pendulum-v1",)))
+    with pytest.raises(SystemExit, match="'sac_single'.*does not exist"):  # listed, but not in that folder
+        benchmark.build_commands(benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), scripts_dir=str(tmp_path)))
 
 
 @pytest.mark.parametrize(
@@ -211,10 +229,10 @@ def test_failing_run_is_reported_failed_with_its_return_code(tmp_path, capsys, e
 def test_a_failure_does_not_hide_the_other_runs(tmp_path):
     scripts = str(tmp_path / "scripts")
     os.makedirs(scripts)
-    fake_scripts(tmp_path / "scripts", code=0, names=("good",))
-    fake_scripts(tmp_path / "scripts", code=3, names=("bad",))
+    fake_scripts(tmp_path / "scripts", code=0, names=("sac_single",))
+    fake_scripts(tmp_path / "scripts", code=3, names=("clas_sac",))
     args = benchmark.Args(
-        algos=("bad", "good"), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir=str(tmp_path / "runs")
+        algos=("clas_sac", "sac_single"), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir=str(tmp_path / "runs")
     )
     results = benchmark.run_local(benchmark.build_commands(args), 2, benchmark.log_paths(args), progress=False)
     assert [(r.status, r.returncode) for r in results] == [("FAILED", 3), ("FAILED", 3), ("ok", 0), ("ok", 0)]
@@ -242,7 +260,7 @@ def test_interrupt_terminates_the_children_and_reports_every_run(tmp_path, signu
             sys.executable,
             os.path.join(benchmark.REPO_DIR, "benchmark.py"),
             "--algos",
-            "algo_a",
+            "sac_single",
             "--envs",
             "e",
             "--seeds",
@@ -314,7 +332,7 @@ def test_slurm_backend_submits_one_job_per_run_with_the_same_commands(tmp_path, 
     scripts = fake_scripts(tmp_path)
     monkeypatch.chdir(tmp_path)  # a relative --runs-dir, as typed on a login node
     args = benchmark.Args(
-        algos=("algo_a",),
+        algos=("sac_single",),
         envs=("e",),
         seeds=(1, 2),
         scripts_dir=scripts,
@@ -337,7 +355,7 @@ def test_slurm_backend_submits_one_job_per_run_with_the_same_commands(tmp_path, 
         "tasks_per_node": 1,
         "slurm_partition": "cpu",
     }
-    logs = [str(tmp_path / "runs" / "logs" / f"e__algo_a__{seed}.log") for seed in (1, 2)]
+    logs = [str(tmp_path / "runs" / "logs" / f"e__sac_single__{seed}.log") for seed in (1, 2)]
     assert [call[:3] for call in executor.calls] == [
         (command, log, str(tmp_path)) for command, log in zip(benchmark.build_commands(args), logs)
     ]
@@ -362,7 +380,9 @@ def test_an_interrupt_during_the_runners_setup_still_stops_the_children(tmp_path
     # built after the runs are submitted, raises KeyboardInterrupt once both children have started.
     scripts = fake_scripts(tmp_path, sleep=120)
     runs = tmp_path / "runs"
-    args = benchmark.Args(algos=("algo_a",), envs=("e",), seeds=(1, 2, 3), workers=2, scripts_dir=scripts, runs_dir=str(runs))
+    args = benchmark.Args(
+        algos=("sac_single",), envs=("e",), seeds=(1, 2, 3), workers=2, scripts_dir=scripts, runs_dir=str(runs)
+    )
     pid_files = [runs / "1.pid", runs / "2.pid"]
 
     def interrupted_bar(*a, **k):
@@ -408,14 +428,20 @@ def test_resume_skips_finished_runs_continues_interrupted_ones_from_their_newest
     tmp_path, capsys
 ):
     runs = tmp_path / "runs"
-    finished = make_run_dir(runs, "e__algo_a__1__100", steps=(50, 100))
-    make_run_dir(runs, "e__algo_a__2__100", incomplete=True, steps=(50,))  # an older attempt that got less far
-    newest = make_run_dir(runs, "e__algo_a__2__200", incomplete=True, steps=(50, 150, 100))
-    make_run_dir(runs, "e__algo_a__3__100", incomplete=True)  # interrupted before its first checkpoint
+    finished = make_run_dir(runs, "e__sac_single__1__100", steps=(50, 100))
+    make_run_dir(runs, "e__sac_single__2__100", incomplete=True, steps=(50,))  # an older attempt that got less far
+    newest = make_run_dir(runs, "e__sac_single__2__200", incomplete=True, steps=(50, 150, 100))
+    make_run_dir(runs, "e__sac_single__3__100", incomplete=True)  # interrupted before its first checkpoint
     make_run_dir(runs, "e__other__4__100", steps=(50,))  # another --exp-name: not this grid's run
     scripts = fake_scripts(tmp_path)
     args = benchmark.Args(
-        algos=("algo_a",), envs=("e",), seeds=(1, 2, 3, 4), scripts_dir=scripts, runs_dir=str(runs), resume=True, dry_run=True
+        algos=("sac_single",),
+        envs=("e",),
+        seeds=(1, 2, 3, 4),
+        scripts_dir=scripts,
+        runs_dir=str(runs),
+        resume=True,
+        dry_run=True,
     )
     assert benchmark.main(args) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -423,18 +449,22 @@ def test_resume_skips_finished_runs_continues_interrupted_ones_from_their_newest
     assert lines[1].endswith(f"--resume {os.path.join(newest, 'checkpoints', 'step_150.pt')}")
     assert "--resume" not in lines[2] and "--resume" not in lines[3] and len(lines) == 4
     # the runs' own --exp-name names their directories: seed 4 under "other" finished
-    other = benchmark.resume_state(str(runs), ["x", "--exp-name", "other"], "algo_a", "e", 4)
+    other = benchmark.resume_state(str(runs), ["x", "--exp-name", "other"], "sac_single", "e", 4)
     assert other == ("skip", str(runs / "e__other__4__100"))
-    assert benchmark.resume_state(str(tmp_path / "none"), [], "algo_a", "e", 1) == ("start", None)
+    assert benchmark.resume_state(str(tmp_path / "none"), [], "sac_single", "e", 1) == ("start", None)
 
 
 def test_checkpoint_interval_reaches_every_run_and_must_be_positive(tmp_path):
     scripts = fake_scripts(tmp_path)
-    args = benchmark.Args(algos=("algo_a", "algo_b"), envs=("e",), seeds=(1,), scripts_dir=scripts, checkpoint_interval=5000)
+    args = benchmark.Args(
+        algos=("sac_single", "clas_sac"), envs=("e",), seeds=(1,), scripts_dir=scripts, checkpoint_interval=5000
+    )
     for command in benchmark.build_commands(args):
         assert shlex.join(command).endswith("--save-model --save-buffer --save-interval 5000")
     with pytest.raises(SystemExit, match="--checkpoint-interval must be at least 1, got 0"):
-        benchmark.build_commands(benchmark.Args(algos=("algo_a",), envs=("e",), scripts_dir=scripts, checkpoint_interval=0))
+        benchmark.build_commands(
+            benchmark.Args(algos=("sac_single",), envs=("e",), scripts_dir=scripts, checkpoint_interval=0)
+        )
 
 
 def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_grid(tmp_path):
@@ -457,10 +487,10 @@ def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_
     ]
     command = [sys.executable, os.path.join(benchmark.REPO_DIR, "benchmark.py"), *flags]
     whole, parts = tmp_path / "whole", tmp_path / "parts"
-    subprocess.run(command + ["--runs-dir", str(whole)], check=True, capture_output=True, timeout=300)
+    subprocess.run(command + ["--runs-dir", str(whole)], check=True, capture_output=True, timeout=900)
     runner = subprocess.Popen(command + ["--runs-dir", str(parts)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for _ in range(3000):  # until seed 2 has a checkpoint (a liveness bound, not a speed check)
+        for _ in range(12000):  # until seed 2 has a checkpoint (a liveness bound, not a speed check: 10 min)
             if any(parts.glob("cooperative-bar__sac_single__2__*/checkpoints/step_*.pt")):
                 break
             time.sleep(0.05)
@@ -471,7 +501,7 @@ def test_a_grid_stopped_midway_and_resumed_logs_the_numbers_of_an_uninterrupted_
             runner.kill()
     assert runner.returncode == 130, err
     assert "| ok |" in out and "| INTERRUPTED (rc=-15) |" in out  # seed 1 finished, seed 2 cut short
-    resumed = subprocess.run(command + ["--runs-dir", str(parts), "--resume"], capture_output=True, text=True, timeout=300)
+    resumed = subprocess.run(command + ["--runs-dir", str(parts), "--resume"], capture_output=True, text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stderr
     assert "| skipped (finished before) |" in resumed.stdout and "ok, resumed from step_" in resumed.stdout
     for seed in (1, 2):

@@ -12,25 +12,8 @@ import clas_sac
 import envs
 import helpers
 import run_utils
-from helpers import scalars
+from helpers import LATENT_KEYS, scalars
 
-KEYS = {
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "charts/SPS",
-    "losses/qf1_values",
-    "losses/qf2_values",
-    "losses/qf1_loss",
-    "losses/qf2_loss",
-    "losses/qf_loss",
-    "losses/actor_loss",
-    "losses/alpha",
-    "losses/alpha_loss",
-    "losses/elbo",
-    "losses/reconstruction",
-    "losses/reconstruction_mse",
-    "losses/kl",
-}
 # a made-up two-agent layout: o_1 = obs[0:5], o_2 = obs[5:10], o_c = obs[10:14]; u_1 = 3, u_2 = 2 entries
 LAYOUT = envs.Layout((envs.Agent("A", slice(0, 5), slice(0, 3)), envs.Agent("B", slice(5, 10), slice(3, 5))), slice(10, 14))
 OBS_DIM, ACT_DIM = 14, 5
@@ -188,7 +171,7 @@ def test_short_run_on_every_task_reaches_sac_and_round_trips(tmp_path, task, obs
     )
     run_dir = clas_sac.main(args)
     logs = scalars(run_dir, without=())
-    assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert LATENT_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
     assert [s for s, _ in logs["losses/actor_loss"]] == [100]  # after the 60 warm-up steps
     assert all(math.isfinite(v) for events in logs.values() for _, v in events)
 

@@ -19,22 +19,8 @@ import torch
 
 import envs
 import run_utils
-from helpers import assert_each_env_rows_chain, only_after, scalars, tiny_args, write
+from helpers import LATENT_KEYS, SAC_KEYS, assert_each_env_rows_chain, only_after, scalars, tiny_args, write
 
-KEYS = {
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "charts/SPS",
-    "losses/qf1_values",
-    "losses/qf2_values",
-    "losses/qf1_loss",
-    "losses/qf2_loss",
-    "losses/qf_loss",
-    "losses/actor_loss",
-    "losses/alpha",
-    "losses/alpha_loss",
-}
-LATENT_KEYS = KEYS | {"losses/elbo", "losses/reconstruction", "losses/reconstruction_mse", "losses/kl"}
 NAMES = {"sac_sharedq": "SHARED_Q", "sac_fulldec": "FULL_DEC"}  # the names the scripts' errors use
 
 
@@ -53,9 +39,9 @@ def test_short_run_on_every_task_reaches_updates_and_logs_every_key(tmp_path, ta
     run_dir = multi.main(tiny_args(multi, tmp_path, env=task, eval_frequency=120))
     logs = scalars(run_dir, without=())
     n_agents = 4 if task == "four-arm-lift" else 2
-    assert KEYS | {"eval/episodic_return", "eval/success_rate"} | {f"losses/alpha_agent{i}" for i in range(n_agents)} <= set(
-        logs
-    )
+    assert SAC_KEYS | {"eval/episodic_return", "eval/success_rate"} | {
+        f"losses/alpha_agent{i}" for i in range(n_agents)
+    } <= set(logs)
     assert f"losses/alpha_agent{n_agents}" not in logs
     assert [s for s, _ in logs["charts/episodic_return"]] == [30, 60, 90, 120]
     assert [s for s, _ in logs["losses/actor_loss"]] == [100]  # updates start after step 60
@@ -128,7 +114,7 @@ def two_env_run(tmp_path_factory, multi):
 def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(two_env_run, multi):
     run_dir, _ = two_env_run
     logs = scalars(run_dir, without=())
-    assert KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
+    assert SAC_KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
     # both environments end their 30-step episodes at steps 60 and 120, each one logged
     assert [s for s, _ in logs["charts/episodic_return"]] == [60, 60, 120, 120]
     assert [v for _, v in logs["charts/episodic_length"]] == [30, 30, 30, 30]
@@ -176,7 +162,7 @@ def test_project_task_runs_with_two_envs(tmp_path, multi):
         eval_frequency=100,
     )
     logs = scalars(multi.main(args), without=())
-    assert KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
+    assert SAC_KEYS | {"eval/episodic_return", "eval/success_rate", "losses/alpha_agent0", "losses/alpha_agent1"} <= set(logs)
     assert [s for s, _ in logs["charts/episodic_return"]] == [50, 50, 100, 100]
     assert all(math.isfinite(v) for events in logs.values() for _, v in events)
 

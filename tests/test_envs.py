@@ -13,6 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs
+import robosuite_tasks
 
 LIFT_TASKS = ("dual-arm-lift", "four-arm-lift", "dual-arm-lift-asym")
 ATTACH_TOLERANCE = 0.003  # m: grip site to handle site; measured 0.3-0.8 mm under random actions
@@ -269,7 +270,7 @@ def test_asymmetric_task_action_sizes():
 )
 def test_bad_input_gives_one_clear_error(kwargs, words):
     with pytest.raises(ValueError) as error:
-        envs.RobosuiteTask(**kwargs)
+        robosuite_tasks.RobosuiteTask(**kwargs)
     for word in words:
         assert word in str(error.value)
 
@@ -292,8 +293,9 @@ assert not heavy(), f"import envs imported {heavy()}"
 gym.make("Pendulum-v1").reset(seed=0)
 gym.make("cooperative-bar").reset(seed=0)
 assert not heavy(), f"a numpy task imported {heavy()}"
-gym.make("dual-arm-peg-in-hole").reset(seed=0)
-assert heavy() == ["robosuite", "mujoco"] and envs.RobosuiteTask.__module__ == "robosuite_tasks"
+env = gym.make("dual-arm-peg-in-hole")
+env.reset(seed=0)
+assert heavy() == ["robosuite", "mujoco"] and type(env.unwrapped).__module__ == "robosuite_tasks"
 """
     root = pathlib.Path(envs.__file__).parent
     result = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=600, check=False)

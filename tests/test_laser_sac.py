@@ -16,25 +16,7 @@ import envs
 import helpers
 import laser_sac
 import run_utils
-from helpers import only_after, scalars, write
-
-KEYS = {
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "charts/SPS",
-    "losses/qf1_values",
-    "losses/qf2_values",
-    "losses/qf1_loss",
-    "losses/qf2_loss",
-    "losses/qf_loss",
-    "losses/actor_loss",
-    "losses/alpha",
-    "losses/alpha_loss",
-    "losses/elbo",
-    "losses/reconstruction",
-    "losses/reconstruction_mse",
-    "losses/kl",
-}
+from helpers import LATENT_KEYS, only_after, scalars, write
 
 
 def tiny_args(tmp_path, **overrides):
@@ -134,7 +116,7 @@ def test_mean_action_draws_no_noise_and_stays_in_the_action_box():
 def test_short_run_on_every_task_reaches_sac_and_logs_every_key(tmp_path, task):
     run_dir = laser_sac.main(tiny_args(tmp_path, env=task, eval_frequency=120))
     logs = scalars(run_dir, without=())
-    assert KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert LATENT_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
     assert "losses/dynamics" not in logs
     assert [s for s, _ in logs["charts/episodic_return"]] == [30, 60, 90, 120]
     assert [s for s, _ in logs["losses/elbo"]] == [100] and [s for s, _ in logs["losses/actor_loss"]] == [100]
@@ -158,7 +140,7 @@ def test_gymnasium_env_with_the_dynamics_term(tmp_path):
     )
     run_dir = laser_sac.main(args)
     logs = scalars(run_dir, without=())
-    assert KEYS | {"eval/episodic_return", "losses/dynamics"} <= set(logs) and "eval/success_rate" not in logs
+    assert LATENT_KEYS | {"eval/episodic_return", "losses/dynamics"} <= set(logs) and "eval/success_rate" not in logs
     assert [s for s, _ in logs["losses/dynamics"]] == [100, 200]
     checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_200.pt"), "Pendulum-v1")
     assert checkpoint["model"]["decoder.net.0.weight"].shape == (32, 3 + 1)  # (o, v), dim(v) = dim(u) = 1

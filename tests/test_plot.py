@@ -1,4 +1,4 @@
-"""Tests of plot.py on synthetic TensorBoard logs with known values.
+"""Tests of plot.py on synthetic TensorBoard logs with known values, and of results_io.py's reader and atomic writes.
 
 pytest tests/test_plot.py
 """
@@ -14,6 +14,7 @@ from scipy import stats
 from torch.utils.tensorboard import SummaryWriter
 
 import plot
+import results_io
 
 STEPS = (0, 10_000, 20_000)
 SHAPE = (0, 2, 1)  # the curve rises, then falls: the best step (10k) is not the final one (20k)
@@ -323,7 +324,7 @@ def test_at_steps_table_leaves_a_step_past_a_runs_end_empty_even_when_the_window
 
 def test_read_scalars_gives_each_tags_events_with_wall_times_and_series_sorts_them_by_step(tmp_path):
     path = write_run(str(tmp_path), "run", {"a": [(0, 1.0), (10, 2.0)], "b": [(5, 3.0)]})
-    scalars = plot.read_scalars(path)
+    scalars = results_io.read_scalars(path)
     assert {tag: [(e.step, e.value) for e in events] for tag, events in scalars.items()} == {
         "a": [(0, 1.0), (10, 2.0)],
         "b": [(5, 3.0)],
@@ -337,17 +338,30 @@ def test_read_scalars_gives_each_tags_events_with_wall_times_and_series_sorts_th
 
 def test_atomic_write_keeps_the_old_file_and_leaves_no_temporary_one_when_the_writer_fails(tmp_path):
     path = str(tmp_path / "table.md")
-    plot.atomic_write(path, "old\n")
+    results_io.atomic_write(path, "old\n")
 
     def failing(f):
         f.write(b"half a table")
         raise RuntimeError("disk full")
 
     with pytest.raises(RuntimeError, match="disk full"):
-        plot.atomic_write(path, failing)
+        results_io.atomic_write(path, failing)
     assert read(path) == "old\n" and os.listdir(tmp_path) == ["table.md"]
-    plot.atomic_write(path, b"new\n")
+    results_io.atomic_write(path, b"new\n")
     assert read(path) == "new\n" and oct(os.stat(path).st_mode & 0o777) == "0o644"
+
+
+def test_atomic_path_gives_a_temporary_name_with_the_writers_suffix_in_the_target_folder(tmp_path):
+    path = str(tmp_path / "videos" / "episode.mp4")
+    with results_io.atomic_path(path, suffix=".tmp.mp4") as tmp:
+        assert os.path.dirname(tmp) == os.path.dirname(path) and tmp.endswith(".tmp.mp4")
+        with open(tmp, "w") as f:
+            f.write("frames")
+        assert not os.path.exists(path)  # a reader never sees half a file
+    assert read(path) == "frames" and os.listdir(tmp_path / "videos") == ["episode.mp4"]
+    with pytest.raises(KeyboardInterrupt), results_io.atomic_path(path) as tmp:
+        raise KeyboardInterrupt
+    assert not os.path.exists(tmp) and read(path) == "frames"
 
 
 def test_welch_interval_matches_numbers_worked_out_by_hand_and_scipys_test():

@@ -15,21 +15,7 @@ import torch
 import envs
 import run_utils
 import sac_single
-from helpers import assert_each_env_rows_chain, only_after, scalars, write
-
-TRAIN_KEYS = {
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "charts/SPS",
-    "losses/qf1_values",
-    "losses/qf2_values",
-    "losses/qf1_loss",
-    "losses/qf2_loss",
-    "losses/qf_loss",
-    "losses/actor_loss",
-    "losses/alpha",
-    "losses/alpha_loss",
-}
+from helpers import SAC_KEYS, assert_each_env_rows_chain, only_after, scalars, write
 
 
 def tiny_args(tmp_path, **overrides):
@@ -61,7 +47,7 @@ def pendulum_checkpoint(tmp_path_factory):
 def test_pendulum_run_reaches_updates_and_logs_every_key(tmp_path):
     run_dir = sac_single.main(tiny_args(tmp_path, total_timesteps=600, eval_frequency=300, eval_episodes=2))
     logs = scalars(run_dir, without=())
-    assert TRAIN_KEYS | {"eval/episodic_return"} <= set(logs)
+    assert SAC_KEYS | {"eval/episodic_return"} <= set(logs)
     assert "eval/success_rate" not in logs  # Pendulum reports no success
     assert [s for s, _ in logs["charts/episodic_return"]] == [200, 400, 600]
     assert [s for s, _ in logs["charts/episodic_length"]] == [200, 400, 600]
@@ -87,7 +73,7 @@ def test_project_task_run_logs_every_key(tmp_path, task):
         eval_episodes=1,
     )
     logs = scalars(sac_single.main(args), without=())
-    assert TRAIN_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert SAC_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
     assert [s for s, _ in logs["charts/episodic_return"]] == [25, 50, 75, 100]
     assert logs["eval/success_rate"][0][1] in (0.0, 1.0)
     assert all(math.isfinite(v) for events in logs.values() for _, v in events)
@@ -222,7 +208,7 @@ def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_pat
         )
     )
     logs = scalars(run_dir, without=())
-    assert TRAIN_KEYS | {"eval/episodic_return"} <= set(logs)
+    assert SAC_KEYS | {"eval/episodic_return"} <= set(logs)
     # 300 iterations of one step in each environment: both end their first 200-step episode at step 400
     assert [s for s, _ in logs["charts/episodic_return"]] == [400, 400]
     assert [v for _, v in logs["charts/episodic_length"]] == [200, 200]
@@ -266,7 +252,7 @@ def test_project_task_runs_with_two_envs(tmp_path):
         eval_episodes=1,
     )
     logs = scalars(sac_single.main(args), without=())
-    assert TRAIN_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
+    assert SAC_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
     assert [s for s, _ in logs["charts/episodic_return"]] == [50, 50, 100, 100]
     assert all(math.isfinite(v) for events in logs.values() for _, v in events)
 

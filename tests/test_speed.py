@@ -1,49 +1,33 @@
-"""Tests of the lean SAC update (issue #7) and of speed.py: each restructuring against the plain, CleanRL-style update.
+"""Tests of speed.py and of what makes the scripts' SAC update cheap (issue #7), on the scripts' own code.
 
     pytest tests/test_speed.py
 
-Exact restructurings (frozen critics, the unchecked Normal, fused Adam, the batched critics speed.py measures) are held
-to exact or float-tolerance equality with the plain computation; the temperature loss on the actor step's log-probs is
-not exact by design, so the formula on the pre-step actor's detached log-probs is pinned.
+Each restructuring of the update is held, in sac_single.py's own classes or its own `main`, to exact or float-tolerance
+equality with the computation it replaced: frozen critics in the actor step, the unchecked Normal, fused Adam; and the
+batched critics speed.py measures to the two critics'. test_every_script_runs_the_lean_update checks, in every script's
+`main`, that the update uses them (and one actor pass per actor step: the temperature loss takes the actor step's
+log-probs, whose formula tests/test_losses.py pins).
 """
 
-import copy
 import importlib
 import tempfile
-import types
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import clas_sac
 import envs
+import results_io
 import sac_single
 import speed
-from benchmark import available_algorithms
+
+OBS, ACT = 49, 14  # dual-arm-lift's sizes
 
 
-def stub_env(obs_dim=49, act_dim=14):
-    """dual-arm-lift's sizes, without the simulator."""
-    return types.SimpleNamespace(
-        observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
-        action_space=gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
-    )
-
-
-def learner(fused=True, hidden_dim=64):
-    return speed.make_learner(stub_env(), seed=0, fused=fused, hidden_dim=hidden_dim, buffer_size=1000)
-
-
-def flags(settings):
-    return {k: v for k, v in settings.items() if k != "fused"}
-
-
-def parameters(L):
-    modules = (L.actor, L.qf1, L.qf2, L.qf1_target, L.qf2_target)
-    return [p.detach().clone() for m in modules for p in m.parameters()] + [L.log_alpha.detach().clone()]
+def stand_in():
+    """dual-arm-lift's spaces, without the simulator."""
+    return speed.StandIn(OBS, ACT)
 
 
 class ScalarReads(TorchDispatchMode):
@@ -59,100 +43,103 @@ class ScalarReads(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def test_frozen_critics_change_nothing_but_the_critic_gradients_nobody_used():
-    # the actor's gradients through frozen critics are the plain computation's: same parameters, bit for bit
-    plain, frozen = learner(fused=False), learner(fused=False)
-    for step in range(3):  # the last one, step 2, updates the actor
-        torch.manual_seed(step)
-        a = speed.sac_update(plain, step, **flags(speed.PLAIN))
-        torch.manual_seed(step)
-        b = speed.sac_update(frozen, step, **{**flags(speed.PLAIN), "freeze_critics": True})
-        assert all(torch.equal(a[k], b[k]) for k in a), step
-    assert all(torch.equal(x, y) for x, y in zip(parameters(plain), parameters(frozen)))
-    # ... while the plain actor step added critic weight gradients, then thrown away by the next zero_grad
-    assert not torch.equal(plain.qf1.fc2.weight.grad, frozen.qf1.fc2.weight.grad)
-    assert all(p.requires_grad for p in list(frozen.qf1.parameters()) + list(frozen.qf2.parameters()))
-
-
-def test_frozen_critics_compute_no_critic_weight_gradient_in_the_actor_step():
-    L = learner()
-    obs = L.rb.sample(32).observations
-    L.qf1.requires_grad_(False)
-    pi, log_pi, _ = L.actor.get_action(obs)
-    (L.alpha * log_pi - L.qf1(obs, pi)).mean().backward()
-    assert all(p.grad is None for p in L.qf1.parameters())
-    assert all(p.grad is not None for p in L.actor.parameters())
-
-
-def test_the_temperature_loss_is_the_formula_on_the_pre_step_actors_detached_log_probs():
-    L = learner()
-    before, rng = copy.deepcopy(L), torch.get_rng_state()
-    out = speed.sac_update(L, 0, policy_frequency=1)  # one actor step, then one temperature step
-    # replay the update's draws on the pre-step copy: the batch, the target's next actions, the actor's
-    torch.set_rng_state(rng)
-    data = before.rb.sample(256)
-    before.actor.get_action(data.next_observations)
-    _, log_pi, _ = before.actor.get_action(data.observations)
-    assert torch.equal(out["alpha_log_pi"], log_pi.detach()) and not out["alpha_log_pi"].requires_grad
-    expected = (-before.log_alpha.exp() * (log_pi.detach() + before.target_entropy)).mean()
-    torch.testing.assert_close(out["alpha_loss"], expected.detach(), rtol=0, atol=0)
-    # d(alpha_loss)/d(log_alpha) = -exp(log_alpha) * mean(log_pi + target_entropy)
-    torch.testing.assert_close(L.log_alpha.grad, expected.detach().view(1))
-
-
-def test_unchecked_normal_draws_and_scores_exactly_as_the_checked_one():
-    actor = sac_single.Actor(stub_env(), 64)
-    obs = torch.randn(32, 49)
-    torch.manual_seed(3)
-    checked = speed.validated_get_action(actor, obs)
-    torch.manual_seed(3)
-    unchecked = actor.get_action(obs)
-    assert all(torch.equal(a, b) for a, b in zip(checked, unchecked))
-
-
-def test_the_lean_update_reads_nothing_back_from_the_device_the_plain_one_does():
-    counts = {}
-    for name, settings in (("plain", speed.PLAIN), ("lean", speed.LEAN)):
-        L = learner(settings["fused"])
-        with ScalarReads() as reads:
-            for step in range(2):
-                speed.sac_update(L, step, **flags(settings))
-        counts[name] = reads.count
-    assert counts["lean"] == 0 and counts["plain"] > 0, counts  # the checked Normal's `if not valid.all()`
-
-
-def test_fused_adam_matches_the_for_loop_adam_to_float_tolerance():
-    loop, fused = learner(fused=False), learner(fused=True)
-    for step in range(6):
-        torch.manual_seed(step)
-        a = speed.sac_update(loop, step, **flags(speed.LEAN))
-        torch.manual_seed(step)
-        b = speed.sac_update(fused, step, **flags(speed.LEAN))
-        for k in a:
-            torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
-    for x, y in zip(parameters(loop), parameters(fused)):
-        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-6)
-
-
-def test_lean_and_plain_update_give_the_same_losses_on_the_same_batch():
-    plain, lean = learner(fused=False), learner(fused=True)
+def actor_step_gradients(freeze):
+    """Gradients of sac_single's policy loss through its critics (trainable, or frozen as its main's actor step)."""
     torch.manual_seed(0)
-    a = speed.sac_update(plain, 0, policy_frequency=1, **flags(speed.PLAIN))
-    torch.manual_seed(0)
-    b = speed.sac_update(lean, 0, policy_frequency=1, **flags(speed.LEAN))
-    assert torch.equal(a["qf_loss"], b["qf_loss"])  # the same batch, targets and critics
-    torch.testing.assert_close(a["actor_loss"], b["actor_loss"], rtol=1e-5, atol=1e-6)  # after one (fused) Adam step
+    actor, qf1, qf2 = (
+        sac_single.Actor(stand_in(), 64),
+        sac_single.SoftQNetwork(stand_in(), 64),
+        sac_single.SoftQNetwork(stand_in(), 64),
+    )
+    obs = torch.randn(32, OBS)
+    qf1.requires_grad_(not freeze)
+    qf2.requires_grad_(not freeze)
+    pi, log_pi, _ = actor.get_action(obs)
+    sac_single.policy_loss(log_pi, qf1(obs, pi), qf2(obs, pi), torch.tensor(0.2)).backward()
+    return [p.grad for p in actor.parameters()], [p.grad for p in list(qf1.parameters()) + list(qf2.parameters())]
+
+
+def test_frozen_critics_give_the_actor_the_same_gradients_and_compute_no_critic_weight_gradient():
+    actor_plain, critics_plain = actor_step_gradients(freeze=False)
+    actor_frozen, critics_frozen = actor_step_gradients(freeze=True)
+    assert all(torch.equal(a, b) for a, b in zip(actor_plain, actor_frozen))  # bit for bit
+    assert all(g is None for g in critics_frozen)
+    # trainable critics would add weight gradients, thrown away by the critic step's next zero_grad
+    assert all(g is not None for g in critics_plain)
+
+
+def test_unchecked_normal_draws_and_scores_exactly_as_the_checked_one_and_reads_nothing_back(monkeypatch):
+    actor = sac_single.Actor(stand_in(), 64)
+    obs = torch.randn(32, OBS)
+    results, reads = {}, {}
+    for checked in (False, True):
+        if checked:  # sac_single's get_action with torch's default argument checks, as CleanRL's
+            normal = torch.distributions.Normal
+            monkeypatch.setattr(torch.distributions, "Normal", lambda loc, scale, validate_args: normal(loc, scale, True))
+        torch.manual_seed(3)
+        with ScalarReads() as counter:
+            results[checked] = actor.get_action(obs)
+        reads[checked] = counter.count
+    assert all(torch.equal(a, b) for a, b in zip(results[False], results[True]))
+    assert reads[False] == 0 and reads[True] > 0, reads  # the checks' `if not valid.all()`: a sync on a GPU
+
+
+def test_fused_adam_trains_sac_single_as_the_for_loop_adam_to_float_tolerance(tmp_path, monkeypatch):
+    args = dict(
+        env=speed.stand_in_id(OBS, ACT),
+        total_timesteps=66,
+        learning_starts=60,  # six updates, three of them with actor steps
+        batch_size=16,
+        hidden_dim=32,
+        buffer_size=1000,
+        eval_frequency=0,
+        save_model=True,
+    )
+    adam, weights = sac_single.optim.Adam, {}
+    for fused in (True, False):
+        monkeypatch.setattr(sac_single.optim, "Adam", lambda params, **kwargs: adam(params, **(kwargs | {"fused": fused})))
+        run_dir = sac_single.main(sac_single.Args(**args, runs_dir=str(tmp_path / str(fused))))
+        weights[fused] = sac_single.load_checkpoint(f"{run_dir}/checkpoints/step_66.pt")
+    for part in ("actor", "qf1", "qf2", "qf1_target", "qf2_target"):
+        for name, value in weights[True][part].items():
+            torch.testing.assert_close(value, weights[False][part][name], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(weights[True]["log_alpha"], weights[False]["log_alpha"], rtol=1e-4, atol=1e-6)
+    assert not all(  # the updates moved the weights: there was something to compare
+        torch.equal(value, weights[True]["qf1_target"][name]) for name, value in weights[True]["qf1"].items()
+    )
+
+
+def test_the_temperature_loss_takes_the_actor_steps_own_log_probs(tmp_path, monkeypatch):
+    # not exact against CleanRL by design (it redraws them from the updated actor): sac_single's main hands the
+    # temperature loss the log-probs its policy loss used, those of the actor before its step; the loss detaches
+    # them (its formula: tests/test_losses.py)
+    policy_log_pis, temperature_log_pis = [], []
+    policy_loss, temperature_loss = sac_single.policy_loss, sac_single.temperature_loss
+
+    def recorded_policy_loss(log_pi, *rest):
+        policy_log_pis.append(log_pi)
+        return policy_loss(log_pi, *rest)
+
+    def recorded_temperature_loss(log_alpha, log_pi, target_entropy):
+        temperature_log_pis.append(log_pi)
+        return temperature_loss(log_alpha, log_pi, target_entropy)
+
+    monkeypatch.setattr(sac_single, "policy_loss", recorded_policy_loss)
+    monkeypatch.setattr(sac_single, "temperature_loss", recorded_temperature_loss)
+    args = dict(env=speed.stand_in_id(OBS, ACT), total_timesteps=66, learning_starts=60, batch_size=16, hidden_dim=32)
+    sac_single.main(sac_single.Args(**args, buffer_size=1000, eval_frequency=0, runs_dir=str(tmp_path)))
+    assert len(policy_log_pis) == 3 * 2  # updates 62, 64, 66: two actor steps each
+    assert all(a is b for a, b in zip(policy_log_pis, temperature_log_pis, strict=True))
 
 
 @pytest.mark.parametrize("batched", [speed.VmapCritics, speed.StackedCritics])
 def test_batched_critics_give_the_two_critics_q_values_and_gradients(batched):
-    L = learner()
-    qf1, qf2 = L.qf1, L.qf2
+    torch.manual_seed(0)
+    qf1, qf2 = sac_single.SoftQNetwork(stand_in(), 64), sac_single.SoftQNetwork(stand_in(), 64)
     both = batched(qf1, qf2)
-    data = L.rb.sample(64)
-    target = torch.randn(64)
-    separate = torch.stack([qf1(data.observations, data.actions), qf2(data.observations, data.actions)])
-    q = both(data.observations, data.actions)
+    obs, actions, target = torch.randn(64, OBS), torch.rand(64, ACT) * 2 - 1, torch.randn(64)
+    separate = torch.stack([qf1(obs, actions), qf2(obs, actions)])
+    q = both(obs, actions)
     torch.testing.assert_close(q, separate)
     speed.critic_loss(separate, target).backward()
     speed.critic_loss(q, target).backward()
@@ -168,7 +155,61 @@ def test_batched_critics_give_the_two_critics_q_values_and_gradients(batched):
                 torch.testing.assert_close(both.biases[i].grad[k, 0], getattr(qf, layer).bias.grad)
 
 
-@pytest.mark.parametrize("algorithm", available_algorithms())
+def test_round_times_are_the_stand_ins_step_intervals_each_holding_its_rounds_updates(tmp_path, monkeypatch):
+    # sac_single's main calls polyak_update twice per update (--target-network-frequency 1): when, in the
+    # stand-in's steps, does each update run?
+    steps_at_update, polyak = [], sac_single.polyak_update
+
+    def recorded(online, target, tau):
+        steps_at_update.append(len(speed.StandIn.last.times))
+        polyak(online, target, tau)
+
+    monkeypatch.setattr(sac_single, "polyak_update", recorded)
+    monkeypatch.setattr(speed, "UPDATE_LEARNING_STARTS", 20)
+    args = speed.defaults(speed.Args())
+    timed, warmup = speed.round_times(speed.stand_in_id(OBS, ACT), args, str(tmp_path), 3, warmup=2, hidden_dim=32)
+    # updates after steps 21..31; warm-up rounds: updates 21-24; timed rounds: 25-26, 27-28, 29-30 (from step 25 to
+    # step 31); the update after the last step is not timed
+    assert steps_at_update[::2] == list(range(21, 32)) and steps_at_update[1::2] == steps_at_update[::2]
+    times = speed.StandIn.last.times
+    assert len(times) == 31 and timed == [times[26] - times[24], times[28] - times[26], times[30] - times[28]]
+    assert warmup == times[24] - times[20] > 0 and all(t > 0 for t in timed)
+    steps_at_update.clear()
+    speed.round_times(speed.stand_in_id(OBS, ACT), args, str(tmp_path), 3, warmup=2, hidden_dim=32, train_frequency=10**9)
+    assert steps_at_update == []  # the update table's baseline: the loop and acting, no update
+
+
+def test_compiled_networks_compiles_the_networks_the_script_builds_while_the_block_runs():
+    actor_class, critic_class = sac_single.Actor, sac_single.SoftQNetwork
+    with speed.compiled_networks(sac_single):
+        actor, critic = sac_single.Actor(stand_in(), 32), sac_single.SoftQNetwork(stand_in(), 32)
+    assert isinstance(actor, actor_class) and isinstance(critic, critic_class)
+    assert actor._compiled_call_impl is not None and critic._compiled_call_impl is not None  # compiled at the first call
+    assert (sac_single.Actor, sac_single.SoftQNetwork) == (actor_class, critic_class)
+    assert sac_single.Actor(stand_in(), 32)._compiled_call_impl is None
+
+
+def test_update_table_times_sac_singles_main_with_and_without_its_update(monkeypatch):
+    monkeypatch.setattr(speed, "UPDATE_TASK", "cooperative-bar")  # the toy task's spaces (obs 8, action 4): no simulator
+    monkeypatch.setattr(speed, "UPDATE_BLOCKS", 2)
+    monkeypatch.setattr(speed, "UPDATE_WARMUP", 1)
+    monkeypatch.setattr(speed, "UPDATE_LEARNING_STARTS", 256)
+    table = speed.update_table(speed.defaults(speed.Args(tables=("update",), updates=2, compile=False, profile_rows=3)))
+    lines = table.splitlines()
+    header = lines.index(next(line for line in lines if line.startswith("| sac_single.py's main, on the stand-in |")))
+    acting, scripts = ([cell.strip() for cell in line.strip("|").split("|")] for line in lines[header + 2 : header + 4])
+    assert acting[0].startswith("the loop and acting, no update") and acting[3:] == ["", ""]
+    assert scripts[0] == "the loop, acting and the update (the scripts)" and scripts[4] == "1.00x"
+    assert 0 < float(scripts[3]) < float(scripts[1]) and float(acting[1]) < float(scripts[1])
+    assert abs(float(scripts[2]) - 2 * float(scripts[1])) < 0.02
+    assert "| two SoftQNetworks (the scripts) |" in table and "| total (under the profiler) |" in table
+    # counted in the script's main, at the toy task's sizes: within the bounds of test_flop_count_of_an_update_step...
+    mflop = float(table.split("FLOP bound: a step with its update does ")[1].split(" MFLOP")[0])
+    lower = update_flop_lower_bound(obs=8, act=4) / 1e6
+    assert lower < mflop < 4 * lower
+
+
+@pytest.mark.parametrize("algorithm", results_io.ALGORITHMS)
 def test_every_script_runs_the_lean_update(tmp_path, algorithm, monkeypatch):
     """Six update steps (61..66, no logging step among them) of a tiny run, instrumented: frozen
     critics in the actor loss only, one actor pass per actor step, fused Adam, and no value read
@@ -275,24 +316,28 @@ def test_train_table_times_each_script_at_one_and_two_envs_and_the_benchmark_sch
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[0] == "`sac_single.py`"
     assert float(cells[1]) > 0 and float(cells[2]) > 0 and float(cells[4]) > 0
-    # the ratios are of the unrounded rates
-    assert cells[3].endswith("x") and abs(float(cells[3][:-1]) - float(cells[2]) / float(cells[1])) < 0.02
-    assert cells[5].endswith("x") and abs(float(cells[5][:-1]) - float(cells[4]) / float(cells[1])) < 0.02
+    # the ratios are of the unrounded rates: within what rounding the rates to 0.1 (and the ratio to 0.01) allows
+    for ratio, a, b in ((cells[3], cells[2], cells[1]), (cells[5], cells[4], cells[1])):
+        a, b = float(a), float(b)
+        assert ratio.endswith("x") and abs(float(ratio[:-1]) - a / b) <= 1.1 * (a / b) * (0.05 / a + 0.05 / b) + 0.005
     assert 0 < float(cells[7]) < float(cells[6])  # the update: part of the step
     # sac_single at dual-arm-lift's sizes, batch 256: 0.66 GFLOP per update step (counted in issue #11)
     assert 0.5 < float(cells[8]) < 0.8 and float(cells[9]) > 0
+
+
+def update_flop_lower_bound(obs, act, hidden=256, batch=256):
+    """sac_single.py's update (256x256, batch 256): critic step (forward both critics on the batch and on next states,
+    backward), actor step (forward + backward through both critics). Forward: actor twice (next state, actor step),
+    target critics twice, critics 2 + 2; the backward passes (about 2x forward of what is trained) come on top."""
+    mlp = lambda n_in, n_out: 2 * (n_in * hidden + hidden * hidden + hidden * n_out)  # noqa: E731  FLOP per sample, forward
+    critic, actor = mlp(obs + act, 1), mlp(obs, 2 * act)
+    return batch * (2 * actor + 6 * critic)
 
 
 def test_flop_count_of_an_update_step_grows_with_the_batch():
     args = speed.defaults(speed.Args())
     with tempfile.TemporaryDirectory() as runs_dir:
         one = speed.flops_per_update_step("sac_single", args, runs_dir, starts=100, steps=20)
-    # sac_single.py's update at batch 256 (obs 49, action 14, 256x256): critic step (forward both critics on the batch
-    # and on next states, backward), actor step (forward + backward through both critics): counted, not modelled
-    hidden, obs, act, batch = 256, 49, 14, 256
-    mlp = lambda n_in, n_out: 2 * (n_in * hidden + hidden * hidden + hidden * n_out)  # noqa: E731  FLOP per sample, forward
-    critic, actor = mlp(obs + act, 1), mlp(obs, 2 * act)
-    # forward: actor twice (next state, actor step), target critics twice, critics 2 + 2; backward ~2x forward
-    # of what is trained: critics (critic step), actor and the critics' input gradient (actor step)
-    lower = batch * (2 * actor + 6 * critic)
+    # at dual-arm-lift's sizes: counted, not modelled
+    lower = update_flop_lower_bound(obs=49, act=14)
     assert lower < one < 4 * lower
