@@ -52,7 +52,6 @@ from run_utils import (  # the run plumbing every algorithm script shares
     check_run_args,
     episode_seed,
     evaluate,
-    get_rng_state,
     make_env,
     make_train_envs,
     polyak_update,
@@ -802,8 +801,7 @@ def main(args: Args) -> str:
             if success_rate is not None:
                 writer.add_scalar("eval/success_rate", success_rate, global_step)
 
-        rng = get_rng_state(vec_env, shared_noise=shared_noise.generator)
-        run.save(global_step, episodes, dones, parts, rng, rb)  # with --save-model, see Run.save
+        run.save(global_step, episodes, dones, parts, rb, vec_env, shared_noise=shared_noise.generator)  # see Run.save
         progress.update(args.num_envs)
 
     progress.close()

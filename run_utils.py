@@ -411,9 +411,10 @@ class Run:
         )
         self.next_save = ((resumed_at or 0) // args.save_interval + 1) * args.save_interval
 
-    def save(self, global_step, episodes, dones, parts, rng, rb):
+    def save(self, global_step, episodes, dones, parts, rb, vec_env, **generators):
         """With --save-model, a checkpoint at the first step at or after each save interval at which every
-        environment's episode ends (exact resume), and at the end: every part's state, the RNGs, the buffer."""
+        environment's episode ends (exact resume), and at the end: every part's state, the RNGs (get_rng_state's,
+        with the named torch generators: read only when a checkpoint is written), the buffer."""
         args = self.args
         if not args.save_model or not ((dones.all() and global_step >= self.next_save) or global_step == args.total_timesteps):
             return
@@ -433,7 +434,7 @@ class Run:
                 "episodes": episodes,
                 "episode_boundary": bool(dones.all()),
                 **state,
-                "rng": rng,
+                "rng": get_rng_state(vec_env, **generators),
                 "buffer": rb.state_dict() if args.save_buffer else None,
             },
         )

@@ -36,7 +36,6 @@ from run_utils import (  # the run plumbing every algorithm script shares
     check_run_args,
     episode_seed,
     evaluate,
-    get_rng_state,
     make_env,
     make_train_envs,
     mean_action_policy,
@@ -516,7 +515,7 @@ def main(args: Args) -> str:
             if success_rate is not None:
                 writer.add_scalar("eval/success_rate", success_rate, global_step)
 
-        run.save(global_step, episodes, dones, parts, get_rng_state(vec_env), rb)  # with --save-model, see Run.save
+        run.save(global_step, episodes, dones, parts, rb, vec_env)  # with --save-model, see Run.save
         progress.update(args.num_envs)
 
     progress.close()

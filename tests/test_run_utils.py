@@ -186,14 +186,19 @@ def test_a_run_is_incomplete_until_it_finishes_and_saves_at_episode_ends_after_e
     run = run_utils.Run(flags, "toy", 2, "cooperative-bar__test__1__0")
     assert os.path.exists(os.path.join(run.dir, "INCOMPLETE"))
     rb, net = run_utils.ReplayBuffer(10, 1, 1, "cpu"), torch.nn.Linear(1, 1)
+    vec_env = gym.vector.SyncVectorEnv([lambda: run_utils.make_env("cooperative-bar", 0)])
     ended, running = np.array([True]), np.array([False])
     for step, dones in [(50, ended), (100, running), (120, ended), (150, ended), (200, ended), (300, running)]:
-        run.save(step, [step // 50], dones, {"qf1": net, "log_alpha": torch.zeros(1), "a_optimizer": None}, {}, rb)
+        parts = {"qf1": net, "log_alpha": torch.zeros(1), "a_optimizer": None}
+        run.save(step, [step // 50], dones, parts, rb, vec_env, noise=torch.Generator().manual_seed(step))
     # 100 is mid-episode, so the first episode end after it (120); then 200; and the last step, whatever it is
     assert sorted(os.listdir(os.path.join(run.dir, "checkpoints"))) == ["step_120.pt", "step_200.pt", "step_300.pt"]
     last = torch.load(os.path.join(run.dir, "checkpoints", "step_300.pt"), weights_only=True)
     assert last["algorithm"] == "toy" and last["format"] == 2 and last["episode_boundary"] is False
     assert last["a_optimizer"] is None and last["buffer"] is None and torch.equal(last["log_alpha"], torch.zeros(1))
+    assert torch.equal(last["rng"]["noise"], torch.Generator().manual_seed(300).get_state())  # read when written
+    assert last["rng"]["action_space"] == vec_env.action_space.np_random.bit_generator.state
+    vec_env.close()
     run.finish()
     assert not os.path.exists(os.path.join(run.dir, "INCOMPLETE"))
 
