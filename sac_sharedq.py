@@ -99,23 +99,30 @@ class Args:
     """the discount factor gamma (Haarnoja et al. 2018, Table 1)"""
     tau: float = 0.005
     """target smoothing coefficient (Haarnoja et al. 2018, Table 1)"""
-    batch_size: int = 256
-    """the batch size of samples from the replay memory (Haarnoja et al. 2018, Table 1)"""
-    learning_starts: int = 5_000
-    """uniformly random actions for this many steps before learning starts (CleanRL's default)"""
-    policy_lr: float = 3e-4
-    """the learning rate of the policy network optimizer (Haarnoja et al. 2018, Table 1)"""
-    q_lr: float = 3e-4
-    """the learning rate of the Q network and temperature optimizers (Haarnoja et al. 2018, Table 1; CleanRL uses 1e-3)"""
-    train_frequency: int = 1
-    """gradient updates after every this many environment steps (SB3's train_freq; the robosuite benchmark: 5 with
-    --gradient-steps 2)"""
-    gradient_steps: int = 1
-    """gradient updates after every --train-frequency environment steps (SB3's gradient_steps)"""
-    policy_frequency: int = 2
-    """the frequency of training policy, in gradient updates (delayed, then that many updates at once: CleanRL's default)"""
-    target_network_frequency: int = 1
-    """the frequency of updates for the target networks, in gradient updates (Haarnoja et al. 2018, Table 1)"""
+    batch_size: int = 128
+    """the batch size of samples from the replay memory (robosuite's SAC benchmark, as every result here; Haarnoja
+    et al. 2018, Table 1: 256)"""
+    learning_starts: int = 3_300
+    """uniformly random actions for this many steps before learning starts (robosuite's SAC benchmark, as every
+    result here; CleanRL: 5000)"""
+    policy_lr: float = 1e-3
+    """the learning rate of the policy network optimizer (robosuite's SAC benchmark; Haarnoja et al. 2018, Table 1:
+    3e-4)"""
+    q_lr: float = 5e-4
+    """the learning rate of the Q network and temperature optimizers (robosuite's SAC benchmark; Haarnoja et al.
+    2018, Table 1: 3e-4)"""
+    train_frequency: int = 5
+    """gradient updates after every this many environment steps (SB3's train_freq; robosuite's SAC benchmark: 5,
+    with --gradient-steps 2; SAC's one update per step: 1)"""
+    gradient_steps: int = 2
+    """gradient updates after every --train-frequency environment steps (SB3's gradient_steps; robosuite's SAC
+    benchmark: 2)"""
+    policy_frequency: int = 1
+    """the frequency of training policy, in gradient updates (delayed, then that many updates at once; robosuite's
+    SAC benchmark: 1; CleanRL: 2)"""
+    target_network_frequency: int = 5
+    """the frequency of updates for the target networks, in gradient updates (robosuite's SAC benchmark: 5;
+    Haarnoja et al. 2018, Table 1: 1)"""
     alpha: float = 0.2
     """entropy regularization coefficient (used only without --autotune)"""
     autotune: bool = True
@@ -123,10 +130,10 @@ class Args:
     hidden_dim: int = 256
     """units in each of the two hidden layers of every agent's actor and of the central critics (the paper: two hidden layers;
     256 from Haarnoja et al. 2018)"""
-    eval_frequency: int = 10_000
-    """evaluate the mean action every this many steps (0: never)"""
-    eval_episodes: int = 10
-    """episodes per evaluation (the paper: 10)"""
+    eval_frequency: int = 5_000
+    """evaluate the mean action every this many steps (0: never; the four-arm results: 10000)"""
+    eval_episodes: int = 5
+    """episodes per evaluation (every result here: 5; the paper: 10)"""
     num_envs: int = 1
     """parallel training environments (N > 1: one subprocess each); each iteration takes N steps, then their updates"""
 

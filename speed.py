@@ -158,6 +158,28 @@ UPDATE_TASK = "dual-arm-lift"  # the update table's sizes: obs 49, action 14
 UPDATE_BLOCKS = 4  # runs per variant, the variants' runs interleaved
 UPDATE_WARMUP = 5  # untimed rounds of updates at the start of each run (first calls, torch.compile's compilation)
 UPDATE_LEARNING_STARTS = 300  # random-action steps before a run's first update
+# robosuite's SAC benchmark (shared/reference/README.md): 1,000 updates per 2,500 steps, batch 128, its learning rates;
+# the scripts' defaults
+BENCHMARK_SCHEDULE = dict(
+    train_frequency=5,
+    gradient_steps=2,
+    batch_size=128,
+    policy_frequency=1,
+    target_network_frequency=5,
+    policy_lr=1e-3,
+    q_lr=5e-4,
+)
+# SAC's one update per step (Haarnoja et al. 2018, Table 1; CleanRL's actor delayed to every second update): what the
+# update table and the train table's env columns time, one flag set away from the defaults
+PER_STEP = dict(
+    train_frequency=1,
+    gradient_steps=1,
+    batch_size=256,
+    policy_frequency=2,
+    target_network_frequency=1,
+    policy_lr=3e-4,
+    q_lr=3e-4,
+)
 
 
 class StandIn(gym.Env):
@@ -220,10 +242,10 @@ def compiled_networks(module):
 
 def round_times(env_id, args, runs_dir, rounds, warmup=UPDATE_WARMUP, profiler=None, **overrides):
     """(seconds of each of `rounds` rounds, seconds of the `warmup` rounds before them) of a run of sac_single.main on
-    the stand-in `env_id`, with its defaults (one update per step, batch 256, 256x256 networks) unless `overrides`.
+    the stand-in `env_id`, at one update per step (PER_STEP: batch 256; 256x256 networks) unless `overrides`.
     A round is --policy-frequency steps: each step's critic update, then the actor and temperature updates at the
     last one. The timed rounds follow `warmup` rounds of updates; `profiler` (torch.profiler) records them alone."""
-    frequency, starts = sac_single.Args.policy_frequency, UPDATE_LEARNING_STARTS
+    frequency, starts = PER_STEP["policy_frequency"], UPDATE_LEARNING_STARTS
     first = starts + 1 + warmup * frequency  # the step after which the first timed round's first update runs
     total = first + rounds * frequency  # the last round ends at this step (its own update is not timed)
     module, run = run_args("sac_single", args, runs_dir, total, starts, env=env_id, **overrides)
@@ -294,7 +316,8 @@ def update_table(args):
     task = gym.make(UPDATE_TASK)
     obs_dim, act_dim = task.observation_space.shape[0], task.action_space.shape[0]
     task.close()
-    env_id, frequency, defaults = stand_in_id(obs_dim, act_dim), sac_single.Args.policy_frequency, sac_single.Args
+    env_id, frequency, hidden = stand_in_id(obs_dim, act_dim), PER_STEP["policy_frequency"], sac_single.Args.hidden_dim
+    batch = PER_STEP["batch_size"]
     acting, scripts, compiled = (
         "the loop and acting, no update (`--train-frequency 1000000000`)",
         "the loop, acting and the update (the scripts)",
@@ -327,8 +350,8 @@ def update_table(args):
         ]
         out.append(
             f"sac_single.py's own `main` on a stand-in env with {UPDATE_TASK}'s spaces (obs {obs_dim}, action {act_dim}; "
-            f"a step costs microseconds), its defaults: batch {defaults.batch_size}, hidden {defaults.hidden_dim}, one "
-            f"update per step. Median of {UPDATE_BLOCKS * per_block} rounds ({UPDATE_BLOCKS} runs of each variant, "
+            f"a step costs microseconds), one update per step: batch {batch}, hidden {hidden} "
+            f"(PER_STEP). Median of {UPDATE_BLOCKS * per_block} rounds ({UPDATE_BLOCKS} runs of each variant, "
             f"interleaved, each after {UPDATE_WARMUP} untimed rounds of updates); one round = {frequency} env steps: "
             f"a critic update at each, then {frequency} actor and temperature updates. The update's time is the "
             f"round's minus that of the loop without updates. torch {torch.__version__}, "
@@ -355,10 +378,10 @@ def update_table(args):
         # the twin critics as one batched module: the critic step's forward and backward alone
         torch.manual_seed(args.seed)
         space = StandIn(obs_dim, act_dim)
-        qf1, qf2 = sac_single.SoftQNetwork(space, defaults.hidden_dim), sac_single.SoftQNetwork(space, defaults.hidden_dim)
+        qf1, qf2 = sac_single.SoftQNetwork(space, hidden), sac_single.SoftQNetwork(space, hidden)
         vmapped, stacked = VmapCritics(qf1, qf2), StackedCritics(qf1, qf2)
-        obs, actions = torch.randn(defaults.batch_size, obs_dim), torch.rand(defaults.batch_size, act_dim) * 2 - 1
-        target = torch.randn(defaults.batch_size)
+        obs, actions = torch.randn(batch, obs_dim), torch.rand(batch, act_dim) * 2 - 1
+        target = torch.randn(batch)
         critic_functions = {
             "two SoftQNetworks (the scripts)": lambda: critic_loss(
                 torch.stack([qf1(obs, actions), qf2(obs, actions)]), target
@@ -385,7 +408,7 @@ def update_table(args):
 def profile(env_id, args, runs_dir, rounds, rows):
     """Where the time of sac_single.py's training step goes (torch.profiler, its main on the stand-in), and its
     FLOP bound."""
-    frequency = sac_single.Args.policy_frequency
+    frequency = PER_STEP["policy_frequency"]
     # the arithmetic of a step of the script's own main, its update and the action: counted exactly over updates 11-30
     # (no logging step among them), so a few suffice
     flops_per_step = flops_per_update_step("sac_single", args, runs_dir, starts=10, steps=10, env=env_id)
@@ -428,24 +451,13 @@ def profile(env_id, args, runs_dir, rounds, rows):
 
 # (c) training steps/s of the scripts -------------------------------------------------------------
 
-# robosuite's SAC benchmark (shared/reference/README.md): 1,000 updates per 2,500 steps, batch 128, its learning rates
-BENCHMARK_SCHEDULE = dict(
-    train_frequency=5,
-    gradient_steps=2,
-    batch_size=128,
-    policy_frequency=1,
-    target_network_frequency=5,
-    policy_lr=1e-3,
-    q_lr=5e-4,
-)
-
 
 def run_args(algorithm, args, runs_dir, total, learning_starts, **overrides):
     """(module, Args) of a run of `algorithm` on --train-task (or `overrides`' env), evaluation off, learning (LASER,
-    CLAS: SAC) after `learning_starts`."""
+    CLAS: SAC) after `learning_starts`, at one update per step (PER_STEP) unless `overrides`."""
     module = importlib.import_module(algorithm)
     starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
-    fields = {
+    fields = PER_STEP | {
         "env": args.train_task,
         "seed": args.seed,
         "total_timesteps": total,

@@ -8,6 +8,7 @@ import torch
 
 import envs
 from results_io import read_scalars
+from speed import PER_STEP  # noqa: F401 (SAC's one update per step: the schedule these tests were written for)
 
 # What every SAC script logs (CleanRL's keys), and what the scripts with a latent action model add (diagnostics/*
 # and eval/* come on top, and are tested where they are logged)
@@ -54,8 +55,9 @@ def stub_env(layout=THREE_AGENTS):
 
 def tiny_args(module, tmp_path, **overrides):
     """Args of a script for a run of four 30-step dual-arm-lift episodes with small networks; updates (SAC, or SAC
-    after the latent model's warm-up) after 60 steps."""
+    after the latent model's warm-up) after 60 steps, one update per step (PER_STEP)."""
     fields = dict(
+        PER_STEP,
         env="dual-arm-lift",
         seed=1,
         total_timesteps=120,
@@ -77,9 +79,11 @@ def tiny_args(module, tmp_path, **overrides):
 
 def toy_args(module, tmp_path, start=100, hidden=16, **overrides):
     """Args of a script for a tiny run of the toy task (cooperative-bar): 300 steps, networks of `hidden` units (the
-    latent model's too), updates (or the latent model's warm-up's end) after `start` steps."""
+    latent model's too), updates (or the latent model's warm-up's end) after `start` steps, one update per step
+    (PER_STEP)."""
     fields = module.Args.__dataclass_fields__
     args = dict(
+        PER_STEP,
         env="cooperative-bar",
         seed=1,
         total_timesteps=300,

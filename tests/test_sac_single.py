@@ -15,12 +15,13 @@ import torch
 import envs
 import run_utils
 import sac_single
-from helpers import SAC_KEYS, assert_each_env_rows_chain, only_after, scalars, write
+from helpers import PER_STEP, SAC_KEYS, assert_each_env_rows_chain, only_after, scalars, write
 
 
 def tiny_args(tmp_path, **overrides):
-    """A Pendulum-v1 run of a few hundred steps with small networks (episodes are 200 steps)."""
+    """A Pendulum-v1 run of a few hundred steps with small networks (episodes are 200 steps), one update per step."""
     fields = dict(
+        PER_STEP,
         env="Pendulum-v1",
         seed=1,
         total_timesteps=500,
@@ -368,9 +369,11 @@ def test_track_without_wandb_says_how_to_install_it(tmp_path):
 
 @pytest.mark.slow
 def test_pendulum_learns(tmp_path):
-    # rl-baselines3-zoo's SAC reaches about -160 at this budget; default networks (256x256) and batch size
+    # rl-baselines3-zoo's SAC reaches about -160 at this budget; default networks (256x256), one update per step at
+    # batch 256
     run_dir = sac_single.main(
         sac_single.Args(
+            **PER_STEP,
             env="Pendulum-v1",
             total_timesteps=20_000,
             eval_frequency=10_000,

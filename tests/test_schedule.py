@@ -1,6 +1,7 @@
 """The update schedule (--train-frequency F, --gradient-steps G) in all five scripts.
 
-- F = G = 1, the default, gives the numbers the scripts gave before the flags existed: every logged
+- F = G = 1 (one update per step, the defaults until the scripts took robosuite's SAC benchmark schedule; the
+  flags given), gives the numbers the scripts gave before the flags existed: every logged
   scalar and every weight of a short run match values recorded from that code (tests/data/, written
   by `python tests/test_schedule.py` in a checkout of commit 698d38e, the last one without the flags).
   That run is dual-arm-lift, whose reward is 0 under its first 120 steps' actions; beside it a toy-task run
@@ -23,6 +24,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from helpers import scalars  # noqa: E402
+from speed import BENCHMARK_SCHEDULE, PER_STEP  # noqa: E402
 
 SCRIPTS = ("sac_single", "sac_fulldec", "sac_sharedq", "laser_sac", "clas_sac")
 LATENT = ("laser_sac", "clas_sac")  # warm-up with --warmup-steps; the others start with --learning-starts
@@ -46,8 +48,12 @@ def tiny_args(script, tmp_path, **overrides):
         max_episode_steps=30,
         eval_frequency=60,
         eval_episodes=1,
+        train_frequency=1,
+        gradient_steps=1,
         policy_frequency=2,
         target_network_frequency=3,
+        policy_lr=3e-4,
+        q_lr=3e-4,
         runs_dir=str(tmp_path / "runs"),
     )
     fields.update(dict(warmup_steps=61, model_hidden_dim=32) if script in LATENT else dict(learning_starts=61))
@@ -139,7 +145,19 @@ def assert_matches(now, reference):
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_default_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, script):
+def test_every_script_defaults_to_the_schedule_every_result_ran_at(script):
+    # robosuite's SAC benchmark: `python clas_sac.py --env four-arm-lift` runs what the tables report (README)
+    args = importlib.import_module(script).Args()
+    assert {key: getattr(args, key) for key in BENCHMARK_SCHEDULE} == BENCHMARK_SCHEDULE
+    assert (args.eval_frequency, args.eval_episodes) == (5000, 5)
+    start = {"clas_sac": ("warmup_steps", 20_000), "laser_sac": ("warmup_steps", 100_000)}
+    key, value = start.get(script, ("learning_starts", 3300))
+    assert getattr(args, key) == value
+    assert BENCHMARK_SCHEDULE.keys() == PER_STEP.keys()  # SAC's own schedule is the same flags set otherwise
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_per_step_schedule_gives_the_numbers_recorded_before_the_flags(tmp_path, script):
     with open(REFERENCE) as f:
         reference = json.load(f)[script]
     assert_matches(record_run(script, tmp_path), reference)

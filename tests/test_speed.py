@@ -86,6 +86,7 @@ def test_unchecked_normal_draws_and_scores_exactly_as_the_checked_one_and_reads_
 
 def test_fused_adam_trains_sac_single_as_the_for_loop_adam_to_float_tolerance(tmp_path, monkeypatch):
     args = dict(
+        speed.PER_STEP,
         env=speed.stand_in_id(OBS, ACT),
         total_timesteps=66,
         learning_starts=60,  # six updates, three of them with actor steps
@@ -127,7 +128,7 @@ def test_the_temperature_loss_takes_the_actor_steps_own_log_probs(tmp_path, monk
     monkeypatch.setattr(sac_single, "policy_loss", recorded_policy_loss)
     monkeypatch.setattr(sac_single, "temperature_loss", recorded_temperature_loss)
     args = dict(env=speed.stand_in_id(OBS, ACT), total_timesteps=66, learning_starts=60, batch_size=16, hidden_dim=32)
-    sac_single.main(sac_single.Args(**args, buffer_size=1000, eval_frequency=0, runs_dir=str(tmp_path)))
+    sac_single.main(sac_single.Args(**speed.PER_STEP | args, buffer_size=1000, eval_frequency=0, runs_dir=str(tmp_path)))
     assert len(policy_log_pis) == 3 * 2  # updates 62, 64, 66: two actor steps each
     assert all(a is b for a, b in zip(policy_log_pis, temperature_log_pis, strict=True))
 
@@ -218,17 +219,20 @@ def test_every_script_runs_the_lean_update(tmp_path, algorithm, monkeypatch):
     starts = "warmup_steps" if "warmup_steps" in module.Args.__dataclass_fields__ else "learning_starts"
     extra = {"model_hidden_dim": 32} if "model_hidden_dim" in module.Args.__dataclass_fields__ else {}
     args = module.Args(
-        env="dual-arm-lift",
-        seed=1,
-        total_timesteps=66,
-        batch_size=16,
-        hidden_dim=32,
-        buffer_size=1000,
-        max_episode_steps=30,
-        eval_frequency=0,
-        runs_dir=str(tmp_path / "runs"),
-        **{starts: 60},
-        **extra,
+        **speed.PER_STEP
+        | dict(
+            env="dual-arm-lift",
+            seed=1,
+            total_timesteps=66,
+            batch_size=16,
+            hidden_dim=32,
+            buffer_size=1000,
+            max_episode_steps=30,
+            eval_frequency=0,
+            runs_dir=str(tmp_path / "runs"),
+            **{starts: 60},
+            **extra,
+        )
     )
     reads, critic_calls, actor_passes, fused = ScalarReads(), [], [0], []
 
