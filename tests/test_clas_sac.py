@@ -346,3 +346,33 @@ def test_a_checkpoint_from_before_the_flags_resumes_only_with_the_behaviour_it_r
             actor_trains_decoders=True,
         )
     )
+
+
+def test_each_agent_acts_from_its_own_observation_the_shared_one_and_v_c_alone():
+    # decoder i reads (o_i, o_c, v_i, v_c) and pi_i reads o_i: what another agent observes or its own latent action
+    # v_j never reaches u_i, while v_c, the one latent all agents share, reaches every agent's action
+    latent, policy, model = modules()
+    obs = torch.randn(8, OBS_DIM)
+    with torch.no_grad():
+        v, u = clas_sac.act(policy, model, obs, deterministic=True)
+        for i, agent in enumerate(LAYOUT.agents):
+            other = LAYOUT.agents[1 - i]
+            moved = obs.clone()
+            moved[:, other.obs] += 1.0
+            assert torch.equal(clas_sac.act(policy, model, moved, deterministic=True)[1][:, agent.act], u[:, agent.act])
+            v_other = v.clone()
+            v_other[:, [3, 4] if i == 0 else [0, 1, 2]] += 0.5  # v_2 for agent 1, v_1 for agent 2
+            decoded = model.decode_mean(obs, v_other)
+            assert torch.equal(decoded[:, agent.act], u[:, agent.act])
+            assert not torch.allclose(decoded[:, other.act], u[:, other.act])  # the other agent's did change
+        v_c = v.clone()
+        v_c[:, latent.shared_latent] += 0.5
+        decoded = model.decode_mean(obs, v_c)
+        for agent in LAYOUT.agents:
+            assert not torch.allclose(decoded[:, agent.act], u[:, agent.act])
+        moved = obs.clone()
+        moved[:, LAYOUT.shared_obs] += 1.0  # o_c moves v_c, so both agents' actions
+        v_moved, u_moved = clas_sac.act(policy, model, moved, deterministic=True)
+        assert not torch.allclose(v_moved[:, latent.shared_latent], v[:, latent.shared_latent])
+        for agent in LAYOUT.agents:
+            assert not torch.allclose(u_moved[:, agent.act], u[:, agent.act])

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import sac_fulldec
-from helpers import stub_env
+from helpers import stub_env, toy_args
 
 
 class Learners:
@@ -174,3 +174,26 @@ def test_modules_follow_the_layout_and_the_mean_action_draws_no_noise():
     state = torch.get_rng_state()
     assert torch.equal(learners.policy.get_mean_action(obs), mean)
     assert torch.equal(torch.get_rng_state(), state)  # evaluation leaves training's random stream alone
+
+
+def test_every_agents_critic_target_backs_up_the_one_team_reward(tmp_path, monkeypatch):
+    # FULL_DEC's agents are independent learners of one cooperative task: the loop hands every agent's soft Bellman
+    # backup the same scalar team reward the env returned (not a share of it, not another agent's)
+    calls, target = [], sac_fulldec.soft_bellman_target
+
+    def recorded(rewards, terminations, next_q1, next_q2, next_log_pi, alpha, gamma):
+        value = target(rewards, terminations, next_q1, next_q2, next_log_pi, alpha, gamma)
+        calls.append((rewards, value - (1 - terminations) * gamma * (torch.min(next_q1, next_q2) - alpha * next_log_pi)))
+        return value
+
+    monkeypatch.setattr(sac_fulldec, "soft_bellman_target", recorded)
+    run_dir = sac_fulldec.main(
+        toy_args(sac_fulldec, tmp_path, start=40, total_timesteps=60, batch_size=8, save_model=True, save_buffer=True)
+    )
+    team_rewards = set(sac_fulldec.load_checkpoint(f"{run_dir}/checkpoints/step_60.pt")["buffer"]["rewards"].ravel().tolist())
+    assert len(calls) == 20  # one update per step from step 41 (helpers.PER_STEP)
+    for rewards, backed_up in calls:
+        assert rewards.shape == (8, 1)  # one reward per transition ...
+        assert backed_up.shape == (8, 2)  # ... in both agents' targets
+        torch.testing.assert_close(backed_up, rewards.expand(-1, 2))
+        assert set(rewards.ravel().tolist()) <= team_rewards and rewards.abs().sum() > 0  # the env's, never zero here
