@@ -53,12 +53,15 @@ def stub_env(layout=THREE_AGENTS):
     return env
 
 
+TOY = "cooperative-bar"  # the plumbing's task: physics adds nothing to what the contract tests check
+
+
 def tiny_args(module, tmp_path, **overrides):
-    """Args of a script for a run of four 30-step dual-arm-lift episodes with small networks; updates (SAC, or SAC
-    after the latent model's warm-up) after 60 steps, one update per step (PER_STEP)."""
+    """Args of a script for a run of four 30-step episodes of the toy task (or `env`) with small networks; updates
+    (SAC, or SAC after the latent model's warm-up) after 60 steps, one update per step (PER_STEP)."""
     fields = dict(
         PER_STEP,
-        env="dual-arm-lift",
+        env=TOY,
         seed=1,
         total_timesteps=120,
         batch_size=16,

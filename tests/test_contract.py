@@ -5,7 +5,9 @@ that round-trip and hold the evaluated policy, the same seed giving the same num
 environments counted exactly (also on the asymmetric task), bad input. LASER and CLAS (a latent action
 model, a warm-up): the warm-up trains the latent model only; two environments counted exactly, and the same
 numbers and an exact resume with them.
-What is specific to one algorithm stays in its own test file.
+The short run on every task builds the robot tasks; every other test runs on the toy task (cooperative-bar), where
+the plumbing it checks is the same and physics adds nothing. What is specific to one algorithm stays in its own test
+file.
 """
 
 import importlib
@@ -19,7 +21,7 @@ import torch
 
 import envs
 import run_utils
-from helpers import LATENT_KEYS, SAC_KEYS, assert_each_env_rows_chain, only_after, scalars, tiny_args, write
+from helpers import LATENT_KEYS, SAC_KEYS, TOY, assert_each_env_rows_chain, only_after, scalars, tiny_args, write
 
 NAMES = {"sac_sharedq": "SHARED_Q", "sac_fulldec": "FULL_DEC"}  # the names the scripts' errors use
 
@@ -52,17 +54,17 @@ def test_short_run_on_every_task_reaches_updates_and_logs_every_key(tmp_path, ta
 
 
 @pytest.fixture(scope="module")
-def dual_lift_run(tmp_path_factory, multi):
-    """A dual-arm-lift run with checkpoints (and buffer) at steps 60 and 120 and an evaluation at 120."""
-    tmp_path = tmp_path_factory.mktemp("dual_lift_run")
+def tiny_run(tmp_path_factory, multi):
+    """A toy-task run with checkpoints (and buffer) at steps 60 and 120 and an evaluation at 120."""
+    tmp_path = tmp_path_factory.mktemp("tiny_run")
     args = dict(save_model=True, save_buffer=True, save_interval=60, eval_frequency=120)
     return multi.main(tiny_args(multi, tmp_path, **args)), args
 
 
-def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, dual_lift_run, multi):
-    run_dir, _ = dual_lift_run
-    checkpoint = multi.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
-    env = gym.make("dual-arm-lift", max_episode_steps=30)
+def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, tiny_run, multi):
+    run_dir, _ = tiny_run
+    checkpoint = multi.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), TOY)
+    env = gym.make(TOY, max_episode_steps=30)
     run_utils.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
     torch.manual_seed(123)  # another initialisation, so the comparison below can fail
     reloaded = multi.Policy(env, 32)
@@ -71,7 +73,7 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     action, latent = policy(obs[0].numpy())
     assert latent is None and action.shape == env.action_space.shape
     assert not torch.equal(reloaded.get_mean_action(obs)[0], torch.as_tensor(action))
-    reloaded.load_state_dict(multi.load_checkpoint(str(tmp_path / "again.pt"), "dual-arm-lift")["policy"])
+    reloaded.load_state_dict(multi.load_checkpoint(str(tmp_path / "again.pt"), TOY)["policy"])
     with torch.no_grad():
         assert torch.equal(reloaded.get_mean_action(obs)[0], torch.as_tensor(action))
     # the checkpoint holds the policy that was evaluated at that step
@@ -81,8 +83,8 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     env.close()
 
 
-def test_same_seed_same_numbers_and_another_seed_differs(tmp_path, dual_lift_run, multi):
-    run_dir, args = dual_lift_run
+def test_same_seed_same_numbers_and_another_seed_differs(tmp_path, tiny_run, multi):
+    run_dir, args = tiny_run
     first = scalars(run_dir)
     second = scalars(multi.main(tiny_args(multi, tmp_path / "b", **args)))
     other_seed = scalars(multi.main(tiny_args(multi, tmp_path / "c", seed=2)))
@@ -91,10 +93,10 @@ def test_same_seed_same_numbers_and_another_seed_differs(tmp_path, dual_lift_run
     assert first["losses/qf1_loss"] != other_seed["losses/qf1_loss"]
 
 
-def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run, multi):
-    full, args = dual_lift_run
+def test_resume_matches_uninterrupted_run(tmp_path, tiny_run, multi):
+    full, args = tiny_run
     checkpoint = os.path.join(full, "checkpoints", "step_60.pt")
-    assert multi.load_checkpoint(checkpoint, "dual-arm-lift")["episode_boundary"]
+    assert multi.load_checkpoint(checkpoint, TOY)["episode_boundary"]
     resumed = multi.main(tiny_args(multi, tmp_path, **args, resume=checkpoint))
     expected = only_after(scalars(full), 60)
     assert expected["losses/actor_loss"] and expected["eval/episodic_return"]
@@ -104,7 +106,7 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run, multi):
 
 @pytest.fixture(scope="module")
 def two_env_run(tmp_path_factory, multi):
-    """A dual-arm-lift run in two environments (subprocesses): 60 iterations of one step in each (30-step
+    """A toy-task run in two environments (subprocesses): 60 iterations of one step in each (30-step
     episodes), updates from step 31, checkpoints (and buffer) at steps 60 and 120, evaluations at 60 and 120."""
     tmp_path = tmp_path_factory.mktemp("two_env_run")
     args = dict(num_envs=2, learning_starts=30, save_model=True, save_buffer=True, save_interval=50, eval_frequency=60)
@@ -124,7 +126,7 @@ def test_two_envs_count_steps_exactly_and_store_each_env_own_transitions(two_env
     # the first step at or after 50 at which both environments end an episode: 60
     assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["step_120.pt", "step_60.pt"]
     for step, episodes, updates in [(60, [1, 1], 60 - 30), (120, [2, 2], 120 - 30)]:
-        checkpoint = multi.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{step}.pt"), "dual-arm-lift")
+        checkpoint = multi.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{step}.pt"), TOY)
         assert checkpoint["episodes"] == episodes and checkpoint["episode_boundary"]
         # one critic update per environment step once the buffer holds learning_starts=30 transitions ...
         assert checkpoint["q_optimizer"]["state"][0]["step"].item() == updates
@@ -180,8 +182,8 @@ def test_project_task_runs_with_two_envs(tmp_path, multi):
         "steps not a multiple of envs",
     ],
 )
-def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, dual_lift_run, multi, case):
-    good = os.path.join(dual_lift_run[0], "checkpoints", "step_60.pt")
+def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, tiny_run, multi, case):
+    good = os.path.join(tiny_run[0], "checkpoints", "step_60.pt")
     overrides, message = {
         "gymnasium id": (
             {"env": "Pendulum-v1"},
@@ -198,7 +200,7 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
             {"resume": write(tmp_path / "single.pt", {"algorithm": "sac_single", "format": 1, "env_id": "dual-arm-lift"})},
             rf"written by 'sac_single', expected '{multi.ALGORITHM}'",
         ),
-        "other task": ({"env": "four-arm-lift", "resume": good}, r"for env 'dual-arm-lift', expected 'four-arm-lift'"),
+        "other task": ({"env": "four-arm-lift", "resume": good}, r"for env 'cooperative-bar', expected 'four-arm-lift'"),
         "no envs": ({"num_envs": 0}, r"--num-envs must be positive, got 0"),
         "steps not a multiple of envs": ({"num_envs": 7}, r"--total-timesteps=120 must be a multiple of --num-envs=7"),
     }[case]
@@ -208,7 +210,9 @@ def test_bad_input_raises_one_clear_error_and_leaves_no_run_directory(tmp_path, 
 
 
 def test_latent_two_envs_count_steps_exactly_and_store_each_env_own_transitions(tmp_path, latent):
-    run_dir = latent.main(tiny_args(latent, tmp_path, num_envs=2, eval_frequency=120, save_model=True, save_buffer=True))
+    # on dual-arm-lift, whose episodes never end early (the toy task ends one on success, here at step 68)
+    args = dict(env="dual-arm-lift", num_envs=2, eval_frequency=120, save_model=True, save_buffer=True)
+    run_dir = latent.main(tiny_args(latent, tmp_path, **args))
     logs = scalars(run_dir, without=())
     assert LATENT_KEYS | {"eval/episodic_return", "eval/success_rate"} <= set(logs)
     assert all(math.isfinite(v) for events in logs.values() for _, v in events)
@@ -249,9 +253,7 @@ def test_latent_two_envs_same_seed_same_numbers_and_exact_resume(tmp_path, laten
 def test_warmup_trains_only_the_latent_model(tmp_path, latent):
     # checkpoints at the episode ends 30, 60 (both in the warm-up), 90 and 120
     run_dir = latent.main(tiny_args(latent, tmp_path, save_model=True, save_interval=30))
-    ckpt = {
-        s: latent.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{s}.pt"), "dual-arm-lift") for s in (30, 60, 90)
-    }
+    ckpt = {s: latent.load_checkpoint(os.path.join(run_dir, "checkpoints", f"step_{s}.pt"), TOY) for s in (30, 60, 90)}
 
     def same(name, a, b):
         return all(torch.equal(x, y) for x, y in zip(ckpt[a][name].values(), ckpt[b][name].values()))

@@ -16,7 +16,7 @@ import envs
 import helpers
 import laser_sac
 import run_utils
-from helpers import LATENT_KEYS, only_after, scalars, write
+from helpers import LATENT_KEYS, TOY, only_after, scalars, write
 
 
 def tiny_args(tmp_path, **overrides):
@@ -156,17 +156,17 @@ def test_evaluation_does_not_change_training(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def dual_lift_run(tmp_path_factory):
-    """A dual-arm-lift run with checkpoints (and buffer) at every episode end and an evaluation at 120."""
-    tmp_path = tmp_path_factory.mktemp("dual_lift_run")
+def tiny_run(tmp_path_factory):
+    """A toy-task run with checkpoints (and buffer) at every episode end and an evaluation at 120."""
+    tmp_path = tmp_path_factory.mktemp("tiny_run")
     args = dict(save_model=True, save_buffer=True, save_interval=30, eval_frequency=120)
     return laser_sac.main(tiny_args(tmp_path, **args)), args
 
 
-def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, dual_lift_run):
-    run_dir, _ = dual_lift_run
-    checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")
-    env = gym.make("dual-arm-lift", max_episode_steps=30)
+def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, tiny_run):
+    run_dir, _ = tiny_run
+    checkpoint = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), TOY)
+    env = gym.make(TOY, max_episode_steps=30)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     run_utils.save_checkpoint(str(tmp_path / "again.pt"), checkpoint)
     torch.manual_seed(123)  # another initialisation, so the comparison below can fail
@@ -177,7 +177,7 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     assert action.shape == (act_dim,) and latent.shape == (act_dim,)  # the latent defaults to the action's size
     with torch.no_grad():
         assert not torch.equal(laser_sac.act(*reloaded, obs, deterministic=True)[1][0], torch.as_tensor(action))
-        again = laser_sac.load_checkpoint(str(tmp_path / "again.pt"), "dual-arm-lift")
+        again = laser_sac.load_checkpoint(str(tmp_path / "again.pt"), TOY)
         reloaded[0].load_state_dict(again["policy"])
         reloaded[1].load_state_dict(again["model"])
         v, decoded = laser_sac.act(*reloaded, obs, deterministic=True)
@@ -189,8 +189,8 @@ def test_checkpoint_round_trip_gives_identical_deterministic_actions(tmp_path, d
     env.close()
 
 
-def test_same_seed_same_numbers_and_another_seed_differs(tmp_path, dual_lift_run):
-    run_dir, args = dual_lift_run
+def test_same_seed_same_numbers_and_another_seed_differs(tmp_path, tiny_run):
+    run_dir, args = tiny_run
     first = scalars(run_dir)
     second = scalars(laser_sac.main(tiny_args(tmp_path / "b", **args)))
     other_seed = scalars(laser_sac.main(tiny_args(tmp_path / "c", seed=2)))
@@ -200,10 +200,10 @@ def test_same_seed_same_numbers_and_another_seed_differs(tmp_path, dual_lift_run
     assert first["losses/elbo"] != other_seed["losses/elbo"]
 
 
-def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
-    full, args = dual_lift_run
+def test_resume_matches_uninterrupted_run(tmp_path, tiny_run):
+    full, args = tiny_run
     checkpoint = os.path.join(full, "checkpoints", "step_60.pt")  # the warm-up's last step
-    assert laser_sac.load_checkpoint(checkpoint, "dual-arm-lift")["episode_boundary"]
+    assert laser_sac.load_checkpoint(checkpoint, TOY)["episode_boundary"]
     resumed = laser_sac.main(tiny_args(tmp_path, **args, resume=checkpoint))
     expected = only_after(scalars(full), 60)
     assert expected["losses/actor_loss"] and expected["losses/elbo"] and expected["eval/episodic_return"]
@@ -211,8 +211,8 @@ def test_resume_matches_uninterrupted_run(tmp_path, dual_lift_run):
     assert not os.path.exists(os.path.join(resumed, "INCOMPLETE"))
 
 
-def test_a_checkpoint_from_before_the_flags_changed_resumes_only_with_the_behaviour_it_ran(tmp_path, dual_lift_run):
-    full, args = dual_lift_run
+def test_a_checkpoint_from_before_the_flags_changed_resumes_only_with_the_behaviour_it_ran(tmp_path, tiny_run):
+    full, args = tiny_run
     checkpoint = torch.load(os.path.join(full, "checkpoints", "step_60.pt"), weights_only=True)
     # written while --save-latents existed (evaluation only, now gone): it resumes, with the same numbers
     checkpoint["args"]["save_latents"] = True
@@ -331,6 +331,6 @@ def test_the_dynamics_term_trains_the_dynamics_model_in_the_loop(tmp_path, monke
 
     monkeypatch.setattr(laser_sac, "LatentActionModel", build)
     run_dir = laser_sac.main(tiny_args(tmp_path, dynamics_weight=1.0, save_model=True))
-    trained = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), "dual-arm-lift")["model"]
+    trained = laser_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"), TOY)["model"]
     (weights,) = initial
     assert weights and all(not torch.equal(trained[k], v) for k, v in weights.items())  # only the dynamics term moves them
