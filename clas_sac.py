@@ -21,11 +21,13 @@ of as many as u_i.
 
     python clas_sac.py --env four-arm-lift --seed 1
     python clas_sac.py --env dual-arm-lift --observability full
-    python clas_sac.py --env four-arm-lift --latent-regularizer entropy --actor-trains-decoders --warmup-steps 100000
+    python clas_sac.py --env four-arm-lift --latent-regularizer entropy --actor-trains-decoders --warmup-steps 100000 \
+        --latent-agent-dim None
 
-The last is the paper's configuration. The paper gives no latent sizes: v_i as large as u_i (`--latent-agent-dim
-None`, 7 on the Panda tasks: one entry per joint) and a 6-entry v_c (its example, a wrench on the object) are this
-project's reading of it, not the paper's numbers.
+The last is our reading of the paper's configuration: the paper gives no latent sizes, so v_i as large as u_i (7 on
+the Panda tasks: one entry per joint) and a 6-entry v_c (its example, a wrench on the object) are this project's
+reading, not the paper's numbers; nor does it give an update schedule (the defaults are robosuite's SAC benchmark's,
+which every result here ran at).
 
 The SAC skeleton is sac_single.py's, line for line: `diff sac_single.py clas_sac.py` shows the method.
 """
