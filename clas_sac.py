@@ -121,7 +121,8 @@ class Args:
     et al. 2018, Table 1: 256)"""
     warmup_steps: int = 20_000
     """uniformly random actions for this many steps, training only the latent action model (the paper: 100k, which
-    delays CLAS's SAC by 80k steps against the baselines for no gain on dual-arm-peg-in-hole: README)"""
+    delays CLAS's SAC by 80k steps against the baselines for no gain on dual-arm-peg-in-hole: README; the lifts:
+    5000, results/dual-arm-lift-controls/RULE.md)"""
     policy_lr: float = 1e-3
     """the learning rate of the policy network optimizer (robosuite's SAC benchmark; Haarnoja et al. 2018, Table 1:
     3e-4)"""
