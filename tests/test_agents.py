@@ -3,8 +3,8 @@
 The exact check (same numbers) is tests/test_evaluate.py's, on agents exported in the test; here the agents are
 committed files evaluated on whatever CPU runs the suite, whose float32 rounding may differ from the training
 machine's: so the return is compared within 3% and the success rate within one episode. The default suite plays the
-first agent by name (SHARED_Q's, which holds the pot in all of its episodes, so rounding cannot move its return far);
-the others run under `pytest -m slow`.
+SHARED_Q's agent (it holds the pot in all of its episodes, so rounding cannot move its return far); the others run
+under `pytest -m slow`.
 """
 
 import csv
@@ -18,6 +18,7 @@ import evaluate
 
 RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
 AGENTS = sorted(glob.glob(os.path.join(RESULTS, "*", "agents", "*.pt")))
+DEFAULT_SUITE = "sac_sharedq_seed1_step200000.pt"  # the one the default suite plays
 
 
 def logged(agent_path, checkpoint):
@@ -30,11 +31,13 @@ def logged(agent_path, checkpoint):
 
 
 def test_there_are_exported_agents():
-    assert AGENTS, f"no exported agents under {RESULTS}/*/agents"
+    assert DEFAULT_SUITE in map(os.path.basename, AGENTS), f"no {DEFAULT_SUITE} under {RESULTS}/*/agents"
 
 
 @pytest.mark.parametrize(
-    "path", [pytest.param(p, marks=() if i == 0 else pytest.mark.slow) for i, p in enumerate(AGENTS)], ids=os.path.basename
+    "path",
+    [pytest.param(p, marks=() if os.path.basename(p) == DEFAULT_SUITE else pytest.mark.slow) for p in AGENTS],
+    ids=os.path.basename,
 )
 def test_an_exported_agent_plays_the_return_its_run_logged(path):
     module, checkpoint = evaluate.load(path)
