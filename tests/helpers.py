@@ -8,7 +8,7 @@ import torch
 
 import envs
 from results_io import read_scalars
-from speed import PER_STEP  # noqa: F401 (SAC's one update per step: the schedule these tests were written for)
+from speed import PER_STEP  # SAC's one update per step: the schedule these tests were written for
 
 # What every SAC script logs (CleanRL's keys), and what the scripts with a latent action model add (diagnostics/*
 # and eval/* come on top, and are tested where they are logged)
