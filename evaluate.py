@@ -4,6 +4,7 @@
     python evaluate.py CLAS.pt --mask --latents --coordination --video  # CLAS's analyses and an MP4
     python evaluate.py --env four-arm-lift --baselines random zero      # the policies every table is read against
     python evaluate.py CLAS.pt --export results/four-arm-lift/agents    # the policy alone, loadable like a checkpoint
+    python evaluate.py --sweep-tables A/sweep.csv B/sweep.csv --out AB  # earlier sweeps side by side, none replayed
 
 Each checkpoint is loaded and turned into its mean-action policy by its own algorithm script. Episodes are the
 training run's evaluation episodes: episode k resets with the script's `episode_seed(seed, 1, k)`, `seed` the run's
@@ -45,6 +46,10 @@ class Args:
     sweep.png: the paper's two panels)"""
     force_ranges: tuple[str, ...] = ()
     """force ranges for --sweep as LO,HI in N, "none" for no force (default: none and the paper's seven)"""
+    sweep_tables: tuple[str, ...] = ()
+    """sweep.csv files of earlier --sweep runs over the same force ranges: their rows side by side as one sweep in --out,
+    no episode played (a checkpoint's sweep rows do not depend on the other checkpoints of its run); --episodes: the
+    count they were played with, for the labels"""
     mask: bool = False
     """CLAS only: reward and success with and without the shared latent v_c zeroed (mask.csv, mask.md)"""
     latents: bool = False
@@ -192,6 +197,9 @@ def lagged_correlation(x, y, max_lag):
     return lags, np.array(corrs)
 
 
+SWEEP_COLUMNS = ["checkpoint", "force_range", "success_rate", "mean_return", "std_return"]
+
+
 def sweep(loaded, labels, env_id, args, progress):
     """Success rate and mean episode reward per force range and checkpoint: sweep.csv, and sweep.md in the paper's
     layout (a row per force range, a column per checkpoint)."""
@@ -212,6 +220,12 @@ def sweep(loaded, labels, env_id, args, progress):
                 }
             )
         env.close()
+    write_sweep(rows, labels, args.episodes, args.out)
+    return rows
+
+
+def write_sweep(rows, labels, episodes, out):
+    """sweep.csv, sweep.md (a row per force range, a column per checkpoint) and sweep.png from the sweep's rows."""
     lines = ["| force range (N) | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for force_range in dict.fromkeys(row["force_range"] for row in rows):
         cells = [next(r for r in rows if r["force_range"] == force_range and r["checkpoint"] == label) for label in labels]
@@ -220,11 +234,38 @@ def sweep(loaded, labels, env_id, args, progress):
             + " | ".join(f"{100 * c['success_rate']:.0f}% ({c['mean_return']:.1f})" for c in cells)
             + " |"
         )
-    lines.append(f"\nsuccess rate over {args.episodes} episodes (mean episode reward)")
-    columns = ["checkpoint", "force_range", "success_rate", "mean_return", "std_return"]
-    write_table(os.path.join(args.out, "sweep"), rows, columns, markdown="\n".join(lines) + "\n")
-    sweep_figure(rows, labels, args.episodes, os.path.join(args.out, "sweep.png"))
-    return rows
+    lines.append(f"\nsuccess rate over {episodes} episodes (mean episode reward)")
+    write_table(os.path.join(out, "sweep"), rows, SWEEP_COLUMNS, markdown="\n".join(lines) + "\n")
+    sweep_figure(rows, labels, episodes, os.path.join(out, "sweep.png"))
+
+
+def read_sweeps(paths):
+    """The rows of earlier sweep.csv files, numbers as floats, and their checkpoints' labels in order; one clear error
+    if a file is no sweep table, two files share a label, or their force ranges differ."""
+    rows, ranges = [], {}
+    for path in paths:
+        try:
+            with open(path, newline="") as f:
+                mine = list(csv.DictReader(f))
+        except OSError as error:
+            raise ValueError(f"cannot read sweep table {path!r}: {error}") from error
+        if not mine or list(mine[0]) != SWEEP_COLUMNS:
+            raise ValueError(f"{path!r} is not a sweep.csv of evaluate.py --sweep (columns {', '.join(SWEEP_COLUMNS)})")
+        for row in mine:
+            row.update({key: float(row[key]) for key in SWEEP_COLUMNS[2:]})
+        clash = {row["checkpoint"] for row in mine} & {row["checkpoint"] for row in rows}
+        if clash:
+            raise ValueError(f"checkpoint {sorted(clash)[0]!r} of {path!r} is in an earlier sweep table too")
+        ranges[path] = list(dict.fromkeys(row["force_range"] for row in mine))
+        rows += mine
+    first = paths[0]
+    for path, mine in ranges.items():
+        if mine != ranges[first]:
+            raise ValueError(f"{path!r} has force ranges {mine}, {first!r} has {ranges[first]}: sweep the same ranges")
+    labels = list(dict.fromkeys(row["checkpoint"] for row in rows))
+    # a combined sweep's order: force range first, then checkpoint
+    rows.sort(key=lambda row: (ranges[first].index(row["force_range"]), labels.index(row["checkpoint"])))
+    return rows, labels
 
 
 def sweep_figure(rows, labels, episodes, path):
@@ -466,10 +507,18 @@ def main(args: Args):
     """Run what the flags ask for; every check that can fail runs before anything is written."""
     analyses = args.sweep or args.mask or args.latents or args.coordination or args.video or args.lift_stats
     analyses = analyses or args.export is not None
+    if args.sweep_tables:
+        if analyses or args.baselines or args.checkpoints:
+            raise ValueError("--sweep-tables reads earlier sweeps only: give it no checkpoint, analysis or --baselines")
+        rows, labels = read_sweeps(args.sweep_tables)
+        os.makedirs(args.out, exist_ok=True)
+        write_sweep(rows, labels, args.episodes, args.out)
+        print(open(os.path.join(args.out, "sweep.md")).read())
+        return {"sweep": rows}
     if not (analyses or args.baselines):
         raise ValueError(
             "nothing to do: choose one or more of --sweep --mask --latents --coordination --video --lift-stats "
-            "--export --baselines"
+            "--export --baselines --sweep-tables"
         )
     if analyses and not args.checkpoints:
         raise ValueError("give at least one checkpoint (--baselines alone needs none, only --env)")

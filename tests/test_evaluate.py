@@ -61,6 +61,27 @@ def test_sweep_writes_one_row_per_range_and_checkpoint(tmp_path, checkpoints):
     assert figure.shape[1] > 2 * figure.shape[0]  # two panels side by side
 
 
+def test_sweep_tables_of_separate_sweeps_give_the_combined_sweeps_files(tmp_path, checkpoints):
+    ranges = ("none", "300,350")
+    for k, checkpoint in enumerate(checkpoints):
+        run(tmp_path, [checkpoint], sweep=True, force_ranges=ranges, out=str(tmp_path / f"alone{k}"))
+    run(tmp_path, checkpoints, sweep=True, force_ranges=ranges, out=str(tmp_path / "together"))
+    tables = [str(tmp_path / f"alone{k}" / "sweep.csv") for k in range(2)]
+    evaluate.main(evaluate.Args(sweep_tables=tuple(tables), episodes=2, out=str(tmp_path / "merged")))
+    for name in ("sweep.csv", "sweep.md"):  # byte for byte: no episode of one checkpoint depends on another
+        assert (tmp_path / "merged" / name).read_text() == (tmp_path / "together" / name).read_text()
+    assert (tmp_path / "merged" / "sweep.png").exists()
+    with pytest.raises(ValueError, match=r"'sac_single' of .*alone0/sweep.csv' is in an earlier sweep table too"):
+        evaluate.main(evaluate.Args(sweep_tables=(tables[0], tables[0]), out=str(tmp_path / "twice")))
+    run(tmp_path, checkpoints[1:], sweep=True, force_ranges=("none",), out=str(tmp_path / "fewer"))
+    with pytest.raises(ValueError, match=r"has force ranges \['none'\], .* has \['none', '\[300, 350\]'\]"):
+        evaluate.main(evaluate.Args(sweep_tables=(tables[0], str(tmp_path / "fewer" / "sweep.csv"))))
+    with pytest.raises(ValueError, match="is not a sweep.csv of evaluate.py --sweep"):
+        evaluate.main(evaluate.Args(sweep_tables=(str(tmp_path / "alone0" / "sweep.md"),)))
+    with pytest.raises(ValueError, match="reads earlier sweeps only"):
+        evaluate.main(evaluate.Args(checkpoints=tuple(checkpoints), sweep=True, sweep_tables=tuple(tables)))
+
+
 def test_default_sweep_is_the_papers_eight_ranges():
     assert [evaluate.range_label(r) for r in evaluate.parse_ranges(())] == [
         "none",
