@@ -62,9 +62,9 @@ class Args:
     video: bool = False
     """an MP4 of one episode per checkpoint (episode.mp4, offscreen EGL rendering)"""
     lift_stats: bool = False
-    """lift tasks: per checkpoint, how high the pot gets and how level it stays over the evaluation episodes
-    (lift_stats.csv, lift_stats.md): what separates a pot held level above the success height from one lifted
-    tilted, which the reward scores 0"""
+    """lift tasks: per checkpoint, how high the pot gets and how level it stays over the evaluation episodes, and
+    whose side is low while it is tilted (lift_stats.csv, lift_stats.md): what separates a pot held level above the
+    success height from one lifted tilted, which the reward scores 0"""
     export: str | None = None
     """write each checkpoint's policy alone into this folder as {algorithm}_seed{seed}_step{step}.pt: the entries its
     script's deterministic_policy reads and the run's identity, no critic, optimizer, RNG state or buffer"""
@@ -288,14 +288,26 @@ def sweep_figure(rows, labels, episodes, path):
     save_figure(fig, path)
 
 
+def hand_heights(obs, layout):
+    """World heights of each arm's end-effector, (steps, arms), read from observations: o_i is the arm's joint
+    positions and velocities, then its end-effector's position and quaternion (the tasks' _observe); on the lift tasks
+    each end-effector is welded to its handle, so these are the handles' heights."""
+    obs = np.asarray(obs)
+    return np.stack([obs[:, a.obs.stop - 5] for a in layout.agents], axis=1)  # z: 3rd of the position's 3, then 4
+
+
 def lift_stats(module, checkpoint, label, env, args, progress):
     """Lift tasks: the pot's path over the evaluation episodes, as means over them of each episode's highest and last
     height, its largest and last tilt from the vertical, the share of steps it is level (r_dir = 1: tilt at most
-    envs.MAX_TILT_DEG) and above the success height."""
-    per_episode = []
+    envs.MAX_TILT_DEG) and above the success height; and which side drops: over all the steps the pot is not level,
+    the share in which each arm's hand is the lowest."""
+    per_episode, lowest = [], []
+    layout = env.unwrapped.layout
     for trace in play(module, checkpoint, env, args):
         height = np.array([info["pot_height"] for info in trace["info"]])
         tilt = np.degrees(np.arccos(np.clip([info["cos_tilt"] for info in trace["info"]], -1.0, 1.0)))
+        after = hand_heights([*trace["obs"][1:], trace["final_obs"]], layout)  # the state each info describes
+        lowest += list(np.argmin(after[tilt > envs.MAX_TILT_DEG], axis=1))
         per_episode.append(
             {
                 "max_height": height.max(),
@@ -308,10 +320,15 @@ def lift_stats(module, checkpoint, label, env, args, progress):
             }
         )
     progress.update(args.episodes)
+    shares = {
+        f"lowest_hand_share_arm{i}": float(np.mean(np.equal(lowest, i))) if lowest else float("nan")
+        for i in range(layout.n_agents)
+    }
     return {
         "checkpoint": label,
         "episodes": args.episodes,
         **{k: float(np.mean([e[k] for e in per_episode])) for k in per_episode[0]},
+        **shares,
     }
 
 

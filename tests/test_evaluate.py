@@ -338,6 +338,50 @@ def test_lift_stats_are_the_episodes_pot_heights_and_tilts(tmp_path, checkpoints
     assert (tmp_path / "out" / "lift_stats.md").exists()
 
 
+def test_hand_heights_are_the_handles_heights():
+    env = evaluate.make_env(TASK)
+    obs, _ = env.reset(seed=3)
+    sim_env, rows = env.unwrapped.sim_env, []
+    for _ in range(30):
+        obs, *_ = env.step(env.action_space.sample())
+        sites = [sim_env.sim.model.site_name2id(sim_env.pot.important_sites[f"handle{i}"]) for i in range(2)]
+        rows.append((obs, sim_env.sim.data.site_xpos[sites, 2].copy()))
+    env.close()
+    measured = evaluate.hand_heights([o for o, _ in rows], env.unwrapped.layout)
+    np.testing.assert_allclose(measured, np.array([z for _, z in rows]), atol=0.01)  # the weld holds to millimetres
+
+
+def test_lift_stats_name_the_arm_whose_hand_is_lowest_while_the_pot_tilts(tmp_path, checkpoints, monkeypatch):
+    env = evaluate.make_env(TASK)
+    obs, info = env.reset(seed=0)
+    env.close()
+    layout, steps = env.unwrapped.layout, 4
+    z = [a.obs.stop - 5 for a in layout.agents]  # each hand's height in o_i
+
+    def observation(low_arm):
+        o = obs.copy()
+        o[z] = 1.0
+        if low_arm is not None:
+            o[z[low_arm]] = 0.5
+        return o
+
+    # lowest hand per observation (None: all level), cos_tilt per step; the tilt after a step is read against the
+    # hands after it: arm 1 in the three tilted steps of the first episode, arm 0 in the one of the second
+    episodes = [([None, 1, 1, 1, 1], [1.0, 0.5, 0.5, 0.5]), ([1, 0, 0, 0, 0], [0.5, 1.0, 1.0, 1.0])]
+    traces = [
+        {
+            "obs": [observation(low) for low in lows[:steps]],
+            "final_obs": observation(lows[steps]),
+            "info": [{**info, "pot_height": 0.1, "cos_tilt": c} for c in cos],
+            "return": 0.0,
+        }
+        for lows, cos in episodes
+    ]
+    monkeypatch.setattr(evaluate, "play", lambda *args, **kwargs: traces)
+    [row] = run(tmp_path, checkpoints[:1], lift_stats=True)["lift_stats"]
+    assert (row["lowest_hand_share_arm0"], row["lowest_hand_share_arm1"]) == (0.25, 0.75)
+
+
 def test_two_checkpoints_of_one_run_are_labelled_by_their_steps(tmp_path):
     run_dir = clas_sac.main(toy_args(clas_sac, tmp_path, save_model=True, save_interval=150))
     paths = [os.path.join(run_dir, "checkpoints", f"step_{step}.pt") for step in (150, 300)]
