@@ -342,9 +342,9 @@ def test_hand_heights_are_the_handles_heights():
     env = evaluate.make_env(TASK)
     obs, _ = env.reset(seed=3)
     sim_env, rows = env.unwrapped.sim_env, []
+    sites = [sim_env.sim.model.site_name2id(sim_env.pot.important_sites[f"handle{i}"]) for i in range(2)]
     for _ in range(30):
         obs, *_ = env.step(env.action_space.sample())
-        sites = [sim_env.sim.model.site_name2id(sim_env.pot.important_sites[f"handle{i}"]) for i in range(2)]
         rows.append((obs, sim_env.sim.data.site_xpos[sites, 2].copy()))
     env.close()
     measured = evaluate.hand_heights([o for o, _ in rows], env.unwrapped.layout)
@@ -365,7 +365,7 @@ def test_lift_stats_name_the_arm_whose_hand_is_lowest_while_the_pot_tilts(tmp_pa
             o[z[low_arm]] = 0.5
         return o
 
-    # lowest hand per observation (None: all level), cos_tilt per step; the tilt after a step is read against the
+    # lowest hand per observation (None: all hands at one height), cos_tilt per step; the tilt after a step is read against the
     # hands after it: arm 1 in the three tilted steps of the first episode, arm 0 in the one of the second
     episodes = [([None, 1, 1, 1, 1], [1.0, 0.5, 0.5, 0.5]), ([1, 0, 0, 0, 0], [0.5, 1.0, 1.0, 1.0])]
     traces = [
