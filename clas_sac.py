@@ -550,7 +550,8 @@ def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False
         ),
     )
     policy.load_state_dict(checkpoint["policy"])
-    model.load_state_dict(checkpoint["model"])
+    # acting runs the latent policies and the decoders; the encoder and the prior only train them (--export drops them)
+    model.decoders.load_state_dict({key: checkpoint["model"]["decoders." + key] for key in model.decoders.state_dict()})
     return mean_latent_policy(policy, model, device, mask_shared_latent)
 
 

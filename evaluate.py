@@ -66,8 +66,9 @@ class Args:
     whose side is low while it is tilted (lift_stats.csv, lift_stats.md): what separates a pot held level above the
     success height from one lifted tilted, which the reward scores 0"""
     export: str | None = None
-    """write each checkpoint's policy alone into this folder as {algorithm}_seed{seed}_step{step}.pt: the entries its
-    script's deterministic_policy reads and the run's identity, no critic, optimizer, RNG state or buffer"""
+    """write each checkpoint's policy alone into this folder as {exp_name}_seed{seed}_step{step}.pt: the entries (and
+    state-dict keys) its script's deterministic_policy reads and the run's identity, no critic, optimizer, RNG state
+    or buffer; of CLAS's latent model only the decoders"""
     baselines: tuple[Literal["random", "zero"], ...] = ()
     """policies without a checkpoint, on --env: uniform random actions, the zero action (baselines.csv, baselines.md)"""
     baseline_seeds: tuple[int, ...] = (1, 2, 3)
@@ -371,32 +372,42 @@ def baselines(env_id, args, progress):
 
 
 class ReadRecorder(dict):
-    """A checkpoint that notes which of its entries are read: deterministic_policy reads what acting needs."""
+    """A checkpoint that notes which of its entries are read, and which keys of the entries that are dicts (state
+    dicts): deterministic_policy reads what acting needs (CLAS: of its latent model, the decoders alone)."""
 
     def __init__(self, checkpoint):
         super().__init__(checkpoint)
-        self.read = set()
+        self.read, self.nested = set(), {}
 
     def __getitem__(self, key):
         self.read.add(key)
-        return super().__getitem__(key)
+        value = super().__getitem__(key)
+        if isinstance(value, dict):  # load_state_dict reads a state dict key by key
+            value = self.nested.setdefault(key, ReadRecorder(value))
+        return value
 
     def get(self, key, default=None):
-        self.read.add(key)
-        return super().get(key, default)
+        return self[key] if key in self else default
+
+    def kept(self, key):
+        """The entry as acting read it: a dict with only the keys read, anything else whole."""
+        value = super().__getitem__(key)
+        return {k: value[k] for k in self.nested[key].read} if key in self.nested else value
 
 
 IDENTITY = ("algorithm", "format", "env_id", "args", "run_name", "global_step")  # what load() and the labels read
 
 
 def export_agent(module, checkpoint, env, folder):
-    """Write the checkpoint's policy alone (the entries its script's deterministic_policy reads, and the run's
-    identity) to `folder`/{algorithm}_seed{seed}_step{step}.pt; a training script refuses to --resume from it."""
+    """Write the checkpoint's policy alone (the entries and state-dict keys its script's deterministic_policy reads,
+    and the run's identity) to `folder`/{exp_name}_seed{seed}_step{step}.pt; a training script refuses to --resume
+    from it."""
     recorder = ReadRecorder(checkpoint)
     module.deterministic_policy(recorder, env)
-    agent = {key: checkpoint[key] for key in (*IDENTITY, *sorted(recorder.read - set(IDENTITY)))}
+    agent = {key: checkpoint[key] for key in IDENTITY}
+    agent.update({key: recorder.kept(key) for key in sorted(recorder.read - set(IDENTITY))})
     agent["policy_only"] = True
-    name = f"{checkpoint['algorithm']}_seed{checkpoint['args']['seed']}_step{checkpoint['global_step']}.pt"
+    name = f"{checkpoint['args']['exp_name']}_seed{checkpoint['args']['seed']}_step{checkpoint['global_step']}.pt"
     path = os.path.join(folder, name)
     atomic_write(path, lambda f: torch.save(agent, f))
     return path

@@ -292,6 +292,8 @@ def test_an_exported_agent_plays_its_runs_logged_return_and_holds_only_the_polic
     assert os.path.basename(exported) == f"{script}_seed1_step300.pt"
     agent = torch.load(exported, weights_only=True)
     assert agent["policy_only"] and not {"qf1", "qf1_target", "q_optimizer", "rng", "buffer"} & set(agent)
+    if script == "clas_sac":  # of the latent model acting needs the decoders alone, not the encoder or the prior
+        assert agent["model"] and all(key.startswith("decoders.") for key in agent["model"])
     assert os.path.getsize(exported) < os.path.getsize(path)
     env = evaluate.make_env("cooperative-bar")
     traces = evaluate.play(*evaluate.load(exported), env, evaluate.Args(episodes=3))
