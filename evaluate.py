@@ -575,9 +575,9 @@ def main(args: Args):
             raise ValueError(f"--mask and --latents are CLAS-only: {path!r} is a {checkpoint['algorithm']} checkpoint")
     if (args.latents or args.lift_stats) and "lift" not in env_id:
         raise ValueError(f"--latents and --lift-stats follow the pot's height: a lift task, not {env_id!r}")
-    labels = [checkpoint["algorithm"] for _, checkpoint in loaded]
-    if len(set(labels)) < len(labels):  # two runs of one algorithm: name them by run
-        labels = [f"{checkpoint['algorithm']} ({checkpoint['run_name']})" for _, checkpoint in loaded]
+    labels = [checkpoint["args"]["exp_name"] for _, checkpoint in loaded]  # the script's name unless the run chose one
+    if len(set(labels)) < len(labels):  # two runs of one experiment: name them by run
+        labels = [f"{label} ({checkpoint['run_name']})" for label, (_, checkpoint) in zip(labels, loaded)]
     if len(set(labels)) < len(labels):  # two checkpoints of one run: and by step
         labels = [f"{label}, step {checkpoint['global_step']}" for label, (_, checkpoint) in zip(labels, loaded)]
 

@@ -390,3 +390,21 @@ def test_two_checkpoints_of_one_run_are_labelled_by_their_steps(tmp_path):
     rows = evaluate.main(evaluate.Args(tuple(paths), mask=True, episodes=1, out=str(tmp_path / "out")))["mask"]
     name = os.path.basename(run_dir)
     assert [r["checkpoint"] for r in rows] == [f"clas_sac ({name}), step {s}" for s in (150, 150, 300, 300)]
+
+
+def test_checkpoints_are_labelled_by_their_runs_exp_name(tmp_path):
+    run_dir = sac_single.main(
+        toy_args(
+            sac_single,
+            tmp_path,
+            start=30,
+            env=TASK,
+            total_timesteps=60,
+            max_episode_steps=20,
+            save_model=True,
+            exp_name="sac_single_lr3e-4",
+        )
+    )
+    [path] = (tmp_path / run_dir / "checkpoints").glob("step_*.pt")
+    rows = run(tmp_path, [str(path)], sweep=True, force_ranges=("none",), episodes=1)["sweep"]
+    assert [r["checkpoint"] for r in rows] == ["sac_single_lr3e-4"]
