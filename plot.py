@@ -79,6 +79,9 @@ class Args:
     baselines: str | None = None
     """a CSV of untrained policies (`evaluate.py --baselines`: policy, seed, mean_return, success_rate): a line per
     policy in every panel (mean over its seeds) and its rows in the --at-steps table, the same at every step"""
+    algos: tuple[str, ...] = ()
+    """keep only these algorithms (their exp names, e.g. clas_sac_warmup5k), leaving out a folder's other curves
+    (empty: all)"""
     seeds: tuple[str, ...] = ()
     """keep only these seeds of an algorithm, each ALGO=S,S,... (e.g. clas_sac=3,4,5,6,7: the seeds run after its
     settings were chosen on seeds 1 and 2); the other algorithms keep all theirs"""
@@ -597,7 +600,12 @@ def main(args):
     runs, skipped = (csv_runs, []) if csv_runs else load_runs(args.runs_dir, args.key, args.include_incomplete)
     for message in skipped:
         print(f"skipped {message}")
+    present = sorted({run.algo for run in runs})
+    unknown = [algo for algo in args.algos if algo not in present]
+    if runs and unknown:
+        raise SystemExit(f"plot.py: --algos {unknown[0]!r} has no run in {args.runs_dir!r}; it has: {', '.join(present)}")
     kept = parse_seeds(args.seeds)
+    runs = [run for run in runs if (not args.algos or run.algo in args.algos)]
     runs = [run for run in runs if run.algo not in kept or run.seed in kept[run.algo]]
     if not runs:
         raise SystemExit(f"plot.py: no usable run directories in {args.runs_dir!r}")

@@ -410,6 +410,11 @@ def test_at_steps_table_adds_baseline_rows_and_the_welch_interval_of_a_compariso
     table = read(tmp_path / "s_at_steps.md")  # clas_sac's seed 2 alone: one seed, no interval
     assert "| task / clas_sac | 1 |" not in table and "| task / clas_sac | mean of 1 | 3.0" in table
     assert "| task / sac_single | mean of 2 |" in table and "| task | clas_sac - sac_single | - |" in table
+    plot.main(plot.Args(str(runs), at_steps=(10,), algos=("sac_single",), out=str(tmp_path / "a")))
+    table = read(tmp_path / "a_at_steps.md")  # --algos leaves the folder's other curves out
+    assert "| task / sac_single | mean of 2 |" in table and "clas_sac" not in table
+    with pytest.raises(SystemExit, match="--algos 'sac_fulldec' has no run .* it has: clas_sac, sac_single"):
+        plot.main(plot.Args(str(runs), algos=("sac_fulldec",), out=str(tmp_path / "a")))
     with pytest.raises(SystemExit, match="bad --seeds 'clas_sac=a'"):
         plot.parse_seeds(["clas_sac=a"])
     with pytest.raises(SystemExit, match="bad --compare 'clas_sac'"):
