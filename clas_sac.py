@@ -16,7 +16,7 @@ stream (`SharedNoise`), so their v_c agree without communication.
 
 Four defaults depart from the paper (docs/algorithms.md, "CLAS"; measured on dual-arm-peg-in-hole, README): the
 latent policies are regularized towards the prior (KL(pi_k || p_k), as SPiRL) instead of SAC's entropy bonus, the
-ELBO alone trains the decoders, the warm-up is 20k steps instead of 100k, and each v_i has at most 3 entries instead
+ELBO alone trains the decoders, the warm-up is 5k steps instead of 100k, and each v_i has at most 3 entries instead
 of as many as u_i.
 
     python clas_sac.py --env four-arm-lift --seed 1
@@ -119,10 +119,10 @@ class Args:
     batch_size: int = 128
     """the batch size of samples from the replay memory (robosuite's SAC benchmark, as every result here; Haarnoja
     et al. 2018, Table 1: 256)"""
-    warmup_steps: int = 20_000
+    warmup_steps: int = 5_000
     """uniformly random actions for this many steps, training only the latent action model (the paper: 100k, which
-    delays CLAS's SAC by 80k steps against the baselines for no gain on dual-arm-peg-in-hole: README; the lifts:
-    5000, results/dual-arm-lift-controls/RULE.md)"""
+    delays CLAS's SAC against the baselines for no gain on dual-arm-peg-in-hole; 5k picked by dual-arm-lift's
+    controls and checked on peg-in-hole: results/dual-arm-lift-controls/RULE.md; the peg comparison ran at 20k)"""
     policy_lr: float = 1e-3
     """the learning rate of the policy network optimizer (robosuite's SAC benchmark; Haarnoja et al. 2018, Table 1:
     3e-4)"""

@@ -150,7 +150,7 @@ def test_every_script_defaults_to_the_schedule_every_result_ran_at(script):
     args = importlib.import_module(script).Args()
     assert {key: getattr(args, key) for key in BENCHMARK_SCHEDULE} == BENCHMARK_SCHEDULE
     assert (args.eval_frequency, args.eval_episodes) == (5000, 5)
-    start = {"clas_sac": ("warmup_steps", 20_000), "laser_sac": ("warmup_steps", 100_000)}
+    start = {"clas_sac": ("warmup_steps", 5_000), "laser_sac": ("warmup_steps", 100_000)}
     key, value = start.get(script, ("learning_starts", 3300))
     assert getattr(args, key) == value
     assert BENCHMARK_SCHEDULE.keys() == PER_STEP.keys()  # SAC's own schedule is the same flags set otherwise
