@@ -122,7 +122,8 @@ class Args:
     warmup_steps: int = 5_000
     """uniformly random actions for this many steps, training only the latent action model (the paper: 100k, which
     delays CLAS's SAC against the baselines for no gain on dual-arm-peg-in-hole; 5k picked by dual-arm-lift's
-    controls and checked on peg-in-hole: results/dual-arm-lift-controls/RULE.md; the peg comparison ran at 20k)"""
+    controls and checked on peg-in-hole: results/dual-arm-lift-controls/RULE.md; on new lift seeds it ties with
+    20k: results/dual-arm-lift/RULE.md; the peg comparison ran at 20k)"""
     policy_lr: float = 1e-3
     """the learning rate of the policy network optimizer (robosuite's SAC benchmark; Haarnoja et al. 2018, Table 1:
     3e-4)"""
