@@ -18,7 +18,7 @@ and `{out}_summary.csv`, each atomically.
 import csv
 import io
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Literal
 
 import matplotlib
@@ -88,6 +88,9 @@ class Args:
     compare: tuple[str, ...] = ()
     """pairs A:B of algorithms, e.g. clas_sac:sac_single: the --at-steps table adds, per task and step, A's mean minus
     B's with Welch's 95% interval over the seeds' window means"""
+    also: tuple[str, ...] = ()
+    """ALGO=FOLDER: that folder's `{ALGO}_seed{k}.csv` curves join RUNS_DIR's (one task of CSVs) as its task, to compare
+    with curves kept elsewhere, e.g. clas_sac_warmup5k=results/dual-arm-peg-in-hole-controls"""
 
 
 @dataclass
@@ -291,6 +294,30 @@ def parse_seeds(texts):
         if not sep or not algo or kept[algo] is None:
             raise SystemExit(f"plot.py: bad --seeds {text!r}: expected ALGO=S,S,..., e.g. clas_sac=3,4,5")
     return kept
+
+
+def add_also(runs, texts, key):
+    """`runs` (CSV runs of one task) and each ALGO=FOLDER's `{ALGO}_seed{k}.csv` runs as that task; SystemExit naming a
+    bad entry or a run given twice."""
+    if not texts:
+        return runs
+    tasks = sorted({run.task for run in runs})
+    if len(tasks) != 1:
+        raise SystemExit(f"plot.py: --also joins one task's CSV folder; RUNS_DIR holds CSVs of {len(tasks)} tasks")
+    seen = {(run.algo, run.seed): run.path for run in runs}
+    for text in texts:
+        algo, sep, folder = text.partition("=")
+        if not sep or not algo or not os.path.isdir(folder):
+            raise SystemExit(f"plot.py: bad --also {text!r}: expected ALGO=FOLDER, a folder of {{algo}}_seed{{k}}.csv files")
+        found = [run for run in load_csv_runs(folder, key) if run.algo == algo]
+        if not found:
+            raise SystemExit(f"plot.py: --also {text!r}: no {algo}_seed{{k}}.csv in {folder!r}")
+        for run in found:
+            if (algo, run.seed) in seen:
+                raise SystemExit(f"plot.py: --also {text!r}: {run.path} repeats {seen[algo, run.seed]}")
+            seen[algo, run.seed] = run.path
+            runs.append(replace(run, task=tasks[0]))
+    return runs
 
 
 def parse_compare(texts):
@@ -598,6 +625,9 @@ def main(args):
         return paths
     csv_runs = load_csv_runs(args.runs_dir, args.key) if os.path.isdir(args.runs_dir) else []
     runs, skipped = (csv_runs, []) if csv_runs else load_runs(args.runs_dir, args.key, args.include_incomplete)
+    if args.also and not csv_runs:
+        raise SystemExit(f"plot.py: --also joins CSV folders; {args.runs_dir!r} holds no {{algo}}_seed{{k}}.csv")
+    runs = add_also(runs, args.also, args.key)
     for message in skipped:
         print(f"skipped {message}")
     present = sorted({run.algo for run in runs})

@@ -423,6 +423,37 @@ def test_at_steps_table_adds_baseline_rows_and_the_welch_interval_of_a_compariso
         plot.load_baselines(str(baselines), "charts/episodic_return")
 
 
+def test_also_joins_another_folders_curves_as_the_task_and_compares_across_folders(tmp_path):
+    def write(folder, algo, seed, values):
+        folder.mkdir(exist_ok=True)
+        (folder / f"{algo}_seed{seed}.csv").write_text(
+            "step,episodic_return,success_rate\n" + "".join(f"{s},{v},0\n" for s, v in zip((10, 20), values))
+        )
+
+    main, controls = tmp_path / "dual-arm-lift", tmp_path / "dual-arm-lift-controls"
+    write(main, "clas_sac_paperconfig", 1, (1.0, 2.0))
+    write(main, "clas_sac_paperconfig", 2, (3.0, 6.0))
+    write(controls, "clas_sac_warmup5k", 8, (4.0, 5.0))
+    write(controls, "clas_sac_warmup5k", 9, (6.0, 9.0))
+    write(controls, "clas_sac_other", 8, (100.0, 100.0))  # not asked for: stays out
+    also = (f"clas_sac_warmup5k={controls}",)
+    compare = ("clas_sac_paperconfig:clas_sac_warmup5k",)
+    plot.main(plot.Args(str(main), at_steps=(20,), also=also, compare=compare, out=str(tmp_path / "r")))
+    table = read(tmp_path / "r_at_steps.md")
+    assert "| dual-arm-lift / clas_sac_warmup5k | mean of 2 | 7.0 (5.0-9.0) |" in table and "clas_sac_other" not in table
+    _, low, high = plot.welch_interval([2.0, 6.0], [5.0, 9.0])  # at 20: paperconfig [2, 6], warmup5k [5, 9]
+    assert f"| dual-arm-lift | clas_sac_paperconfig - clas_sac_warmup5k | -3.0 ({low:+.1f} to {high:+.1f}), n=2/2 |" in table
+    write(controls, "clas_sac_paperconfig", 2, (0.0, 0.0))
+    with pytest.raises(SystemExit, match="clas_sac_paperconfig_seed2.csv repeats .*dual-arm-lift/clas_sac_paperconfig_seed2"):
+        plot.main(plot.Args(str(main), also=(f"clas_sac_paperconfig={controls}",), out=str(tmp_path / "r")))
+    with pytest.raises(SystemExit, match="no sac_single_seed"):
+        plot.main(plot.Args(str(main), also=(f"sac_single={controls}",), out=str(tmp_path / "r")))
+    with pytest.raises(SystemExit, match="bad --also 'clas_sac_warmup5k'"):
+        plot.main(plot.Args(str(main), also=("clas_sac_warmup5k",), out=str(tmp_path / "r")))
+    with pytest.raises(SystemExit, match="RUNS_DIR holds CSVs of 2 tasks"):
+        plot.main(plot.Args(str(tmp_path), also=also, out=str(tmp_path / "r")))
+
+
 def test_a_success_band_stays_in_0_1_the_legend_sits_below_and_the_title_says_one_run(tmp_path):
     for seed, values in ((1, (0.0, 0.0, 1.0)), (2, (1.0, 0.0, 1.0))):
         write_run(str(tmp_path), f"peg__clas_sac__{seed}__1", {"eval/success_rate": list(zip((0, 10, 20), values))})
