@@ -90,7 +90,8 @@ class Args:
     B's with Welch's 95% interval over the seeds' window means"""
     also: tuple[str, ...] = ()
     """ALGO=FOLDER: that folder's `{ALGO}_seed{k}.csv` curves join RUNS_DIR's (one task of CSVs) as its task, to compare
-    with curves kept elsewhere, e.g. clas_sac_warmup5k=results/dual-arm-peg-in-hole-controls"""
+    with curves kept elsewhere, e.g. clas_sac_warmup5k=results/dual-arm-peg-in-hole-controls (--algos does not drop
+    them)"""
 
 
 @dataclass
@@ -625,9 +626,6 @@ def main(args):
         return paths
     csv_runs = load_csv_runs(args.runs_dir, args.key) if os.path.isdir(args.runs_dir) else []
     runs, skipped = (csv_runs, []) if csv_runs else load_runs(args.runs_dir, args.key, args.include_incomplete)
-    if args.also and not csv_runs:
-        raise SystemExit(f"plot.py: --also joins CSV folders; {args.runs_dir!r} holds no {{algo}}_seed{{k}}.csv")
-    runs = add_also(runs, args.also, args.key)
     for message in skipped:
         print(f"skipped {message}")
     present = sorted({run.algo for run in runs})
@@ -636,6 +634,9 @@ def main(args):
         raise SystemExit(f"plot.py: --algos {unknown[0]!r} has no run in {args.runs_dir!r}; it has: {', '.join(present)}")
     kept = parse_seeds(args.seeds)
     runs = [run for run in runs if (not args.algos or run.algo in args.algos)]
+    if args.also and not csv_runs:
+        raise SystemExit(f"plot.py: --also joins CSV folders; {args.runs_dir!r} holds no {{algo}}_seed{{k}}.csv")
+    runs = add_also(runs, args.also, args.key)  # after --algos: an algorithm named by --also is always kept
     runs = [run for run in runs if run.algo not in kept or run.seed in kept[run.algo]]
     if not runs:
         raise SystemExit(f"plot.py: no usable run directories in {args.runs_dir!r}")

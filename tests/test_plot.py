@@ -443,6 +443,10 @@ def test_also_joins_another_folders_curves_as_the_task_and_compares_across_folde
     assert "| dual-arm-lift / clas_sac_warmup5k | mean of 2 | 7.0 (5.0-9.0) |" in table and "clas_sac_other" not in table
     _, low, high = plot.welch_interval([2.0, 6.0], [5.0, 9.0])  # at 20: paperconfig [2, 6], warmup5k [5, 9]
     assert f"| dual-arm-lift | clas_sac_paperconfig - clas_sac_warmup5k | -3.0 ({low:+.1f} to {high:+.1f}), n=2/2 |" in table
+    write(main, "sac_single", 1, (0.0, 0.0))
+    plot.main(plot.Args(str(main), at_steps=(20,), algos=("sac_single",), also=also, out=str(tmp_path / "a")))
+    table = read(tmp_path / "a_at_steps.md")  # --algos picks RUNS_DIR's curves; --also's are kept beside them
+    assert "clas_sac_warmup5k | mean of 2" in table and "sac_single | mean of 1" in table and "paperconfig" not in table
     write(controls, "clas_sac_paperconfig", 2, (0.0, 0.0))
     with pytest.raises(SystemExit, match="clas_sac_paperconfig_seed2.csv repeats .*dual-arm-lift/clas_sac_paperconfig_seed2"):
         plot.main(plot.Args(str(main), also=(f"clas_sac_paperconfig={controls}",), out=str(tmp_path / "r")))
