@@ -8,7 +8,7 @@
 
 Each run is `python {algo}.py --env ENV --seed SEED --runs-dir RUNS_DIR [--extra] [--algo-extra]`, in the order
 algorithm, task, seed; `--extra` and `--algo-extra` take one string of flags, written with `=`. Each run logs to
-`{runs_dir}/logs/{env}__{algo}__{seed}.log`; a table of every run's status ends the grid, the exit status is 1 if a
+`{runs_dir}/logs/{env}__{exp_name}__{seed}.log`; a table of every run's status ends the grid, the exit status is 1 if a
 run failed, 130 after Ctrl-C. `--resume` continues a stopped grid; `--backend slurm` submits one job per run (submitit).
 """
 
@@ -220,7 +220,12 @@ def resume_state(runs_dir, command, algo, env, seed):
 
 
 def log_paths(args):
-    return [os.path.join(args.runs_dir, "logs", f"{env}__{algo}__{seed}.log") for algo, env, seed in grid(args)]
+    """Each run's log, named as its run directory is (by its --exp-name), so grids of one algorithm under two
+    --exp-names can share a --runs-dir without writing into each other's logs."""
+    return [
+        os.path.join(args.runs_dir, "logs", f"{env}__{exp_name(command, algo)}__{seed}.log")
+        for command, (algo, env, seed) in zip(build_commands(args), grid(args))
+    ]
 
 
 def child_env(threads_per_run):

@@ -187,6 +187,19 @@ def test_default_workers_is_cores_over_threads_per_run():
     assert benchmark.default_workers(10_000) == 1
 
 
+def test_grids_under_two_exp_names_in_one_runs_dir_keep_separate_logs(tmp_path):
+    scripts = fake_scripts(tmp_path, names=("clas_sac",))
+    runs = str(tmp_path / "runs")
+    for name in ("clas_sac_full", "clas_sac_full_v6"):
+        args = benchmark.Args(
+            algos=("clas_sac",), envs=("e",), seeds=(1,), extra=f"--exp-name {name}", runs_dir=runs, scripts_dir=scripts
+        )
+        assert benchmark.main(args) == 0
+    for name in ("clas_sac_full", "clas_sac_full_v6"):  # the second grid did not overwrite the first one's log
+        assert f"--exp-name {name}\n" in read(os.path.join(runs, "logs", f"e__{name}__1.log"))
+    assert not os.path.exists(os.path.join(runs, "logs", "e__clas_sac__1.log"))
+
+
 def test_local_grid_of_two_tiny_pendulum_runs_is_ok_and_leaves_finished_run_dirs(tmp_path, capsys):
     runs = str(tmp_path / "runs")
     args = benchmark.Args(algos=("sac_single",), envs=("Pendulum-v1",), seeds=(1, 2), extra=TINY, runs_dir=runs, workers=2)
