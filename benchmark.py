@@ -219,12 +219,12 @@ def resume_state(runs_dir, command, algo, env, seed):
     return "start", None
 
 
-def log_paths(args):
-    """Each run's log, named as its run directory is (by its --exp-name), so grids of one algorithm under two
-    --exp-names can share a --runs-dir without writing into each other's logs."""
+def log_paths(args, commands):
+    """Each run's log, named as its run directory is (by the --exp-name of its command), so grids of one algorithm
+    under two --exp-names can share a --runs-dir without writing into each other's logs."""
     return [
         os.path.join(args.runs_dir, "logs", f"{env}__{exp_name(command, algo)}__{seed}.log")
-        for command, (algo, env, seed) in zip(build_commands(args), grid(args))
+        for command, (algo, env, seed) in zip(commands, grid(args))
     ]
 
 
@@ -385,7 +385,7 @@ def raise_keyboard_interrupt(signum, frame):
 def main(args):
     """Run (or print) the grid; returns the exit status: 0 all ok, 1 a run failed, 130 interrupted."""
     commands = build_commands(args)
-    logs = log_paths(args)
+    logs = log_paths(args, commands)
     states = [("start", None)] * len(commands)
     if args.resume:  # finished runs are skipped; interrupted ones continue from their newest checkpoint
         states = [resume_state(args.runs_dir, command, *run) for command, run in zip(commands, grid(args))]

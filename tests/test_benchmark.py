@@ -235,7 +235,7 @@ def test_failing_run_is_reported_failed_with_its_return_code(tmp_path, capsys, e
     assert benchmark.main(args) == 1
     out = capsys.readouterr().out
     assert f"| FAILED (rc={returncode}) |" in out and "1 FAILED of 1 runs" in out
-    [log] = benchmark.log_paths(args)
+    [log] = benchmark.log_paths(args, benchmark.build_commands(args))
     assert in_log in read(log)
 
 
@@ -247,7 +247,8 @@ def test_a_failure_does_not_hide_the_other_runs(tmp_path):
     args = benchmark.Args(
         algos=("clas_sac", "sac_single"), envs=("e",), seeds=(1, 2), scripts_dir=scripts, runs_dir=str(tmp_path / "runs")
     )
-    results = benchmark.run_local(benchmark.build_commands(args), 2, benchmark.log_paths(args), progress=False)
+    commands = benchmark.build_commands(args)
+    results = benchmark.run_local(commands, 2, benchmark.log_paths(args, commands), progress=False)
     assert [(r.status, r.returncode) for r in results] == [("FAILED", 3), ("FAILED", 3), ("ok", 0), ("ok", 0)]
     assert not benchmark.interrupted(results)
 
@@ -408,7 +409,8 @@ def test_an_interrupt_during_the_runners_setup_still_stops_the_children(tmp_path
     monkeypatch.setattr(benchmark, "tqdm", interrupted_bar)
     children = []
     try:
-        results = benchmark.run_local(benchmark.build_commands(args), 2, benchmark.log_paths(args))
+        commands = benchmark.build_commands(args)
+        results = benchmark.run_local(commands, 2, benchmark.log_paths(args, commands))
         children = [int(p.read_text()) for p in pid_files]
     except KeyboardInterrupt:
         pytest.fail("the interrupt escaped run_local, leaving its children running")
