@@ -184,6 +184,14 @@ class Args:
     actor_trains_decoders: bool = False
     """whether the actor loss also trains the decoders, through the decoded action (the paper's: "the policy updates also
     affect the decoder"; on dual-arm-peg-in-hole it wiped out the latent model, README); off, the ELBO alone trains them"""
+    decoder_actor_weight: float = 0.0
+    """after the warm-up, the decoders descend the negative ELBO plus this weight times the actor's -min Q(o, D(o, v)) at
+    the policies' latent samples, in the latent model's optimizer: the paper's "the policy updates also affect the
+    decoder" with the ELBO kept (0: the ELBO alone; results/four-arm-lift-clas-controls/RULE.md, A2)"""
+    decoder_sample: bool = False
+    """while exploring, execute u drawn from the decoders' likelihood p(u | o, v) (a tanh-Gaussian of std --decoder-std),
+    not its mean: exploration in u, off the decoders' image (results/four-arm-lift-clas-controls/RULE.md, A3);
+    evaluation always decodes the mean"""
 
 
 # ALGO LOGIC: initialize agent here:
@@ -402,6 +410,11 @@ class LatentActionModel(nn.Module):
         """The action executed for latent action v: each decoder's mean action."""
         return torch.tanh(self.decode(obs, v)[0])
 
+    def decode_sample(self, obs, v):
+        """An action drawn from the decoders' likelihood p(u | o, v) for latent action v (--decoder-sample)."""
+        mean, log_std = self.decode(obs, v)
+        return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
+
     def prior(self, obs):
         parts = [prior(obs[:, o]) for prior, o in zip(self.priors, self.latent.policy_obs)]
         return torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
@@ -513,14 +526,15 @@ def latent_diagnostics(policy, model, rb, seed, n_obs=64, n_samples=16, n_rows=1
     return out
 
 
-def act(policy, model, obs, mask_shared_latent=False, shared_noise=None, deterministic=False):
+def act(policy, model, obs, mask_shared_latent=False, shared_noise=None, deterministic=False, sample_decoder=False):
     """Latent actions of all agents and their decoded joint action u, for a batch of observations.
-    With `mask_shared_latent`, v_c is replaced by zeros before decoding (the paper's ablation)."""
+    With `mask_shared_latent`, v_c is replaced by zeros before decoding (the paper's ablation); with
+    `sample_decoder`, u is drawn from the decoders' likelihood instead of being its mean (--decoder-sample)."""
     v = policy.get_mean_action(obs) if deterministic else policy.get_action(obs, shared_noise)[0]
     if mask_shared_latent:
         v = v.clone()
         v[:, model.latent.shared_latent] = 0.0
-    return v, model.decode_mean(obs, v)
+    return v, model.decode_sample(obs, v) if sample_decoder else model.decode_mean(obs, v)
 
 
 def mean_latent_policy(policy, model, device, mask_shared_latent=False):
@@ -539,6 +553,13 @@ def mean_latent_policy(policy, model, device, mask_shared_latent=False):
 
 def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False):
     """The checkpoint's mean-action policy for evaluate.py: obs (numpy) -> (action, latent action v)."""
+    policy, model = acting_modules(checkpoint, env, device)
+    return mean_latent_policy(policy, model, device, mask_shared_latent)
+
+
+def acting_modules(checkpoint, env, device="cpu"):
+    """(latent policies, latent action model with the checkpoint's decoders) of a checkpoint or an export: what acting
+    needs (evaluate.py, diagnose.py); the encoder and the prior keep their initial weights."""
     args = checkpoint["args"]
     latent = LatentLayout(
         env.unwrapped.layout, args["observability"], args["latent_agent_dim"], args["latent_shared_dim"], device
@@ -553,7 +574,7 @@ def deterministic_policy(checkpoint, env, device="cpu", mask_shared_latent=False
     policy.load_state_dict(checkpoint["policy"])
     # acting runs the latent policies and the decoders; the encoder and the prior only train them (--export drops them)
     model.decoders.load_state_dict({key: checkpoint["model"]["decoders." + key] for key in model.decoders.state_dict()})
-    return mean_latent_policy(policy, model, device, mask_shared_latent)
+    return policy, model
 
 
 def check_args(args):
@@ -577,6 +598,12 @@ def check_args(args):
         )
     if args.kl_weight < 0 or args.model_lr <= 0:
         raise ValueError(f"need --kl-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.model_lr}")
+    if args.decoder_actor_weight < 0:
+        raise ValueError(f"--decoder-actor-weight must be >= 0, got {args.decoder_actor_weight}")
+    if args.decoder_actor_weight > 0 and args.actor_trains_decoders:
+        raise ValueError(
+            "--decoder-actor-weight and --actor-trains-decoders both send the actor's gradient into the decoders: pick one"
+        )
 
 
 def load_checkpoint(path, env_id=None, device="cpu"):
@@ -589,7 +616,14 @@ def main(args: Args) -> str:
     check_args(args)
     # None without --resume; a checkpoint from before these flags ran with the entropy bonus and decoders in the actor loss
     checkpoint = resume_checkpoint(
-        args, load_checkpoint, added_flags=(("latent_regularizer", "entropy"), ("actor_trains_decoders", True))
+        args,
+        load_checkpoint,
+        added_flags=(
+            ("latent_regularizer", "entropy"),
+            ("actor_trains_decoders", True),
+            ("decoder_actor_weight", 0.0),
+            ("decoder_sample", False),
+        ),
     )
     device = seed_everything(args)
     env, vec_env = make_train_envs(args)  # env's spaces size the networks
@@ -676,6 +710,7 @@ def main(args: Args) -> str:
                     model,
                     torch.as_tensor(obs, dtype=torch.float32, device=device),
                     shared_noise=shared_noise.generator,
+                    sample_decoder=args.decoder_sample,
                 )
             actions = actions.cpu().numpy()
 
@@ -713,6 +748,18 @@ def main(args: Args) -> str:
             # ELBO, paper eq. (elbo_posg): E_q[log p(u | o, v)] - KL(q(v | o, u) || p(v | o))
             reconstruction, kl, decoded = model.elbo_terms(data.observations, data.actions)
             model_loss = elbo_loss(reconstruction, kl, args.kl_weight)
+            if args.decoder_actor_weight > 0 and step > args.warmup_steps:
+                # the paper's "the policy updates also affect the decoder", beside the ELBO: the decoders move their
+                # actions at the policies' latents towards higher Q; frozen critics, the latents held fixed
+                with torch.no_grad():
+                    latents = policy.get_action(data.observations)[0]
+                qf1.requires_grad_(False)
+                qf2.requires_grad_(False)
+                pi = model.decode_mean(data.observations, latents)
+                q_pi = torch.min(qf1(data.observations, pi), qf2(data.observations, pi))
+                model_loss = model_loss - args.decoder_actor_weight * q_pi.mean()
+                qf1.requires_grad_(True)
+                qf2.requires_grad_(True)
 
             model_optimizer.zero_grad()
             model_loss.backward()
