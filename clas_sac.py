@@ -475,6 +475,20 @@ def temperature_loss(log_alpha, regularizers, target_bonus):
     return (-log_alpha.exp() * (regularizers.detach() + target_bonus)).mean(0).sum()
 
 
+def decoder_actor_loss(policy, model, qf1, qf2, obs):
+    """-E[min(Q1, Q2)(o, D(o, v))] at v ~ pi(. | o) held fixed, differentiable in the decoders only (the critics frozen
+    for it): the actor loss's Q term as the decoders see it, --decoder-actor-weight's addition to the negative ELBO."""
+    with torch.no_grad():
+        latents = policy.get_action(obs)[0]
+    qf1.requires_grad_(False)
+    qf2.requires_grad_(False)
+    pi = model.decode_mean(obs, latents)
+    loss = -torch.min(qf1(obs, pi), qf2(obs, pi)).mean()
+    qf1.requires_grad_(True)
+    qf2.requires_grad_(True)
+    return loss
+
+
 def elbo_loss(reconstruction, kl, kl_weight):
     """The negative ELBO (paper eq. elbo_posg), batch mean: "
     "-(E_q[log p(u | o, v)] - kl_weight * KL(q(v | o, u) || p(v | o)))."""
@@ -751,15 +765,9 @@ def main(args: Args) -> str:
             if args.decoder_actor_weight > 0 and step > args.warmup_steps:
                 # the paper's "the policy updates also affect the decoder", beside the ELBO: the decoders move their
                 # actions at the policies' latents towards higher Q; frozen critics, the latents held fixed
-                with torch.no_grad():
-                    latents = policy.get_action(data.observations)[0]
-                qf1.requires_grad_(False)
-                qf2.requires_grad_(False)
-                pi = model.decode_mean(data.observations, latents)
-                q_pi = torch.min(qf1(data.observations, pi), qf2(data.observations, pi))
-                model_loss = model_loss - args.decoder_actor_weight * q_pi.mean()
-                qf1.requires_grad_(True)
-                qf2.requires_grad_(True)
+                model_loss = model_loss + args.decoder_actor_weight * decoder_actor_loss(
+                    policy, model, qf1, qf2, data.observations
+                )
 
             model_optimizer.zero_grad()
             model_loss.backward()

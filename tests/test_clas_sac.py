@@ -376,3 +376,57 @@ def test_each_agent_acts_from_its_own_observation_the_shared_one_and_v_c_alone()
         assert not torch.allclose(v_moved[:, latent.shared_latent], v[:, latent.shared_latent])
         for agent in LAYOUT.agents:
             assert not torch.allclose(u_moved[:, agent.act], u[:, agent.act])
+
+
+def test_decoder_sample_draws_u_from_the_decoders_likelihood_around_its_mean():
+    _, policy, model = modules()  # --decoder-std 0.1: a fixed width
+    obs, v = torch.randn(1, OBS_DIM).expand(4000, -1), torch.rand(1, model.latent.latent_dim).expand(4000, -1) * 2 - 1
+    with torch.no_grad():
+        mean = model.decode(obs, v)[0]
+        u = model.decode_sample(obs, v)
+    noise = torch.atanh(u.clamp(-1 + 1e-6, 1 - 1e-6)) - mean  # pre-tanh: N(0, 0.1^2) per entry
+    assert noise.mean(0).abs().max() < 0.01 and torch.allclose(noise.std(0), torch.full((ACT_DIM,), 0.1), atol=0.01)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        _, sampled = clas_sac.act(policy, model, obs[:8], sample_decoder=True)
+        torch.manual_seed(0)
+        _, decoded = clas_sac.act(policy, model, obs[:8])
+    assert (sampled - decoded).abs().max() > 1e-3  # the policy's sample alike, the action drawn around D(o, v)
+
+
+def test_decoder_actor_loss_moves_the_decoded_actions_towards_higher_q_and_leaves_the_critics_alone():
+    _, policy, model = modules()
+    target = torch.tensor([0.5, -0.5, 0.2, 0.0, 0.3])
+
+    class Critic(torch.nn.Module):  # Q(o, u) = -||u - target||^2, with a weight that must not move
+        def __init__(self):
+            super().__init__()
+            self.scale = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, o, u):
+            return -self.scale * (u - target).pow(2).sum(1, keepdim=True)
+
+    qf1, qf2 = Critic(), Critic()
+    obs = torch.randn(64, OBS_DIM)
+    optimizer = torch.optim.Adam(model.decoders.parameters(), lr=1e-3)
+    torch.manual_seed(1)
+    before = clas_sac.decoder_actor_loss(policy, model, qf1, qf2, obs).item()  # = mean ||D(o, v) - target||^2
+    for _ in range(50):
+        loss = clas_sac.decoder_actor_loss(policy, model, qf1, qf2, obs)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    torch.manual_seed(1)
+    assert clas_sac.decoder_actor_loss(policy, model, qf1, qf2, obs).item() < 0.5 * before
+    assert qf1.scale.grad is None and qf1.scale.requires_grad  # no gradient into the critics, and they stay trainable
+    assert all(p.grad is None for p in policy.parameters())  # nor into the policies: v is held fixed
+
+
+def test_the_decoder_flags_run_and_reject_bad_values(tmp_path):
+    for flags in (dict(decoder_sample=True), dict(decoder_actor_weight=1.0)):
+        run_dir = clas_sac.main(tiny_args(tmp_path, **flags))
+        assert "losses/actor_loss" in scalars(run_dir, without=())
+    with pytest.raises(ValueError, match="--decoder-actor-weight must be >= 0, got -1"):
+        clas_sac.main(tiny_args(tmp_path, decoder_actor_weight=-1.0))
+    with pytest.raises(ValueError, match="pick one"):
+        clas_sac.main(tiny_args(tmp_path, decoder_actor_weight=1.0, actor_trains_decoders=True))
