@@ -5,7 +5,7 @@
     python plot.py runs --key eval/success_rate --spread minmax --out figures/success
     python plot.py runs --export-csv "results/{task}/{algo}_seed{seed}.csv"    # each run's evaluation curve
     python plot.py results/robosuite-benchmark --per-seed --at-steps 50000 100000 --window 12500 \
-        --reference ../shared/reference/robosuite-benchmark-sac-TwoArmPegInHole-PandaPanda-OSC_POSE.csv
+        --reference results/robosuite-benchmark/published_rlkit_sac.csv
     python plot.py results/four-arm-lift --at-steps 100000 200000 --window 12500 \
         --baselines results/four-arm-lift/baselines.csv --compare clas_sac:sac_single   # Welch's 95% interval
 
