@@ -628,7 +628,8 @@ def load_checkpoint(path, env_id=None, device="cpu"):
 def main(args: Args) -> str:
     """Train; return the run directory. Every check that can fail runs before that directory exists."""
     check_args(args)
-    # None without --resume; a checkpoint from before these flags ran with the entropy bonus and decoders in the actor loss
+    # None without --resume; a checkpoint from before these flags ran with the entropy bonus, the decoders in the actor
+    # loss, and neither --decoder-actor-weight nor --decoder-sample
     checkpoint = resume_checkpoint(
         args,
         load_checkpoint,
