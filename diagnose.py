@@ -48,7 +48,7 @@ class Args:
     episodes: int = 5
     """episodes replayed per row"""
     fit_episodes: int = 4
-    """the reference's episodes the fits train on (one more stops them early)"""
+    """the reference's episodes the fits train on (one more picks each fit's best epoch)"""
     seed: int = 1
     """episode k resets with episode_seed(seed, 4, k): the fit's episodes first, then the replayed ones"""
     starts: int = 32
