@@ -130,15 +130,18 @@ class Fitted(nn.Module):
         self.inputs, self.decode = inputs, decode
         self.nets = nn.ModuleList(tanh_mlp(len(index), size, hidden_dim) for index, size in zip(inputs, sizes))
 
+    def outputs(self, obs):
+        return torch.cat([net(obs[:, index]) for net, index in zip(self.nets, self.inputs)], 1)
+
     def forward(self, obs):
-        out = torch.cat([net(obs[:, index]) for net, index in zip(self.nets, self.inputs)], 1)
+        out = self.outputs(obs)
         return out if self.decode is None else self.decode(obs, out)
 
     def policy(self, obs):
         """obs (numpy) -> (action, the networks' outputs: v through the decoders, u for the clone)."""
         with torch.no_grad():
             obs_t = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-            out = torch.cat([net(obs_t[:, index]) for net, index in zip(self.nets, self.inputs)], 1)
+            out = self.outputs(obs_t)
             action = out if self.decode is None else self.decode(obs_t, out)
         return action[0].numpy(), out[0].numpy()
 
@@ -174,7 +177,7 @@ def replay(name, make_policy, reference, env, seeds, progress, fit_error=float("
         returns.append(trace["return"])
         successes.append(trace["success"])
         if "cos_tilt" in trace["info"][0]:  # lift tasks: r_dir = 1 where the pot's tilt is within MAX_TILT_DEG
-            levels.append(np.mean([info["cos_tilt"] >= np.cos(np.radians(envs.MAX_TILT_DEG)) for info in trace["info"]]))
+            levels.append(np.mean(evaluate.tilt_degrees(trace["info"]) <= envs.MAX_TILT_DEG))
         progress.update(1)
     return {
         "row": name,
@@ -195,7 +198,7 @@ def main(args: Args):
     env_id = checkpoint["env_id"]
     ref_module, ref_checkpoint = evaluate.load(args.reference, env_id)  # ValueError if it is for another task
     env = evaluate.make_env(env_id, args.max_episode_steps)
-    policy, model = clas_sac.acting_modules(checkpoint, env)
+    _, model = clas_sac.acting_modules(checkpoint, env)  # the decoders; CLAS's own policies play no part
     model.requires_grad_(False)  # frozen decoders: the projection and the fit move v, never the decoders
     reference = ref_module.deterministic_policy(ref_checkpoint, env)
     seeds = [episode_seed(args.seed, DIAGNOSIS_STREAM, k) for k in range(args.fit_episodes + 1 + args.episodes)]

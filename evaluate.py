@@ -297,6 +297,11 @@ def hand_heights(obs, layout):
     return np.stack([obs[:, a.obs.stop - 5] for a in layout.agents], axis=1)  # z: 3rd of the position's 3, then 4
 
 
+def tilt_degrees(infos):
+    """Lift tasks: the pot's tilt from the vertical at each step (degrees), from the steps' infos."""
+    return np.degrees(np.arccos(np.clip([info["cos_tilt"] for info in infos], -1.0, 1.0)))
+
+
 def lift_stats(module, checkpoint, label, env, args, progress):
     """Lift tasks: the pot's path over the evaluation episodes, as means over them of each episode's highest and last
     height, its largest and last tilt from the vertical, the share of steps it is level (r_dir = 1: tilt at most
@@ -306,7 +311,7 @@ def lift_stats(module, checkpoint, label, env, args, progress):
     layout = env.unwrapped.layout
     for trace in play(module, checkpoint, env, args):
         height = np.array([info["pot_height"] for info in trace["info"]])
-        tilt = np.degrees(np.arccos(np.clip([info["cos_tilt"] for info in trace["info"]], -1.0, 1.0)))
+        tilt = tilt_degrees(trace["info"])
         after = hand_heights([*trace["obs"][1:], trace["final_obs"]], layout)  # the state each info describes
         lowest += list(np.argmin(after[tilt > envs.MAX_TILT_DEG], axis=1))
         per_episode.append(
