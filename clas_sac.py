@@ -192,6 +192,11 @@ class Args:
     """while exploring, execute u drawn from the decoders' likelihood p(u | o, v) (a tanh-Gaussian of std --decoder-std),
     not its mean: exploration in u, off the decoders' image (results/four-arm-lift-clas-controls/RULE.md, A3);
     evaluation always decodes the mean"""
+    decoder_residual: bool = False
+    """each decoder's pre-tanh mean is atanh(v_i) plus its network's output, the network's last layer starting at zero:
+    the action space starts as the identity u_i = v_i and the decoders learn a correction from (o_i, o_c, v_i, v_c), a
+    better-conditioned decoder (needs v_i as large as u_i: --latent-agent-dim None; results/four-arm-lift-clas-controls/
+    RULE.md, A5)"""
 
 
 # ALGO LOGIC: initialize agent here:
@@ -360,15 +365,15 @@ class LatentLayout:
             starts = np.cumsum([0] + self.policy_sizes)
             lat_c = torch.arange(starts[-2], starts[-1], device=device)
             self.decoder_obs = [torch.cat([o, obs_c]) for o in obs_i]  # decoder i: (o_i, o_c, v_i, v_c)
-            self.decoder_latent = [
-                torch.cat([torch.arange(starts[i], starts[i + 1], device=device), lat_c]) for i in range(len(obs_i))
-            ]
+            self.agent_latent = [torch.arange(starts[i], starts[i + 1], device=device) for i in range(len(obs_i))]  # v_i
+            self.decoder_latent = [torch.cat([v_i, lat_c]) for v_i in self.agent_latent]
         else:
             shared_size = latent_shared_dim or sum(act_sizes)
             self.policy_obs, self.policy_sizes = [obs_all], [shared_size]  # pi(v | o)
             self.decoder_obs = [obs_all] * len(obs_i)  # decoder i: (o, v)
             self.decoder_latent = [torch.arange(shared_size, device=device)] * len(obs_i)
             lat_c = torch.arange(shared_size, device=device)
+            self.agent_latent = None  # no v_i
         self.shared_policy = len(self.policy_sizes) - 1  # index of pi_c among the policies
         self.shared_latent = lat_c  # v_c's entries of v, zeroed by act's mask_shared_latent (evaluate.py --mask)
         self.latent_dim = sum(self.policy_sizes)
@@ -382,15 +387,24 @@ class LatentActionModel(nn.Module):
     prior p_psi(v | o): one factor per policy, on that policy's observation, two hidden layers.
     """
 
-    def __init__(self, latent, obs_dim, act_dim, hidden_dim=256, prior_hidden_dim=256, decoder_std=None):
+    def __init__(self, latent, obs_dim, act_dim, hidden_dim=256, prior_hidden_dim=256, decoder_std=None, residual=False):
         super().__init__()
         self.latent = latent
         self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
+        self.residual = residual
+        if residual and (
+            latent.agent_latent is None or [len(v) for v in latent.agent_latent] != [s.stop - s.start for s in latent.act_slices]
+        ):
+            raise ValueError("--decoder-residual needs each v_i as large as u_i: --observability partial, --latent-agent-dim None")
         self.encoder = GaussianMLP(obs_dim + act_dim, latent.latent_dim, hidden_dim, 3)
         self.decoders = nn.ModuleList(
             GaussianMLP(len(o) + len(v), s.stop - s.start, hidden_dim, 3)
             for o, v, s in zip(latent.decoder_obs, latent.decoder_latent, latent.act_slices)
         )
+        if residual:  # the correction starts at zero: u_i = v_i before any training
+            for decoder in self.decoders:
+                nn.init.zeros_(decoder.net[-1].weight)
+                nn.init.zeros_(decoder.net[-1].bias)
         self.priors = nn.ModuleList(
             GaussianMLP(len(o), size, prior_hidden_dim, 2) for o, size in zip(latent.policy_obs, latent.policy_sizes)
         )
@@ -402,6 +416,9 @@ class LatentActionModel(nn.Module):
             for decoder, o, lat in zip(self.decoders, self.latent.decoder_obs, self.latent.decoder_latent)
         ]
         mean, log_std = torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+        if self.residual:  # --decoder-residual: v_i's own pre-tanh value plus the correction (clamped as actions are)
+            own = torch.cat([v[:, index] for index in self.latent.agent_latent], 1)
+            mean = mean + torch.atanh(own.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS))
         if self.decoder_log_std is not None:  # --decoder-std: a fixed likelihood width, see Args
             log_std = torch.full_like(mean, self.decoder_log_std)
         return mean, log_std
@@ -581,9 +598,15 @@ def acting_modules(checkpoint, env, device="cpu"):
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy, model = (
         Policy(latent, args["hidden_dim"]).to(device),
-        LatentActionModel(latent, obs_dim, act_dim, args["model_hidden_dim"], args["hidden_dim"], args["decoder_std"]).to(
-            device
-        ),
+        LatentActionModel(
+            latent,
+            obs_dim,
+            act_dim,
+            args["model_hidden_dim"],
+            args["hidden_dim"],
+            args["decoder_std"],
+            args.get("decoder_residual", False),  # a checkpoint from before the flag: plain decoders
+        ).to(device),
     )
     policy.load_state_dict(checkpoint["policy"])
     # acting runs the latent policies and the decoders; the encoder and the prior only train them (--export drops them)
@@ -614,6 +637,11 @@ def check_args(args):
         raise ValueError(f"need --kl-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.model_lr}")
     if args.decoder_actor_weight < 0:
         raise ValueError(f"--decoder-actor-weight must be >= 0, got {args.decoder_actor_weight}")
+    if args.decoder_residual and (args.observability != "partial" or args.latent_agent_dim is not None):
+        raise ValueError(
+            f"--decoder-residual needs each v_i as large as u_i (--observability partial, --latent-agent-dim None), "
+            f"got --observability {args.observability} --latent-agent-dim {args.latent_agent_dim}"
+        )
     if args.decoder_actor_weight > 0 and args.actor_trains_decoders:
         raise ValueError(
             "--decoder-actor-weight and --actor-trains-decoders both send the actor's gradient into the decoders: pick one"
@@ -629,7 +657,7 @@ def main(args: Args) -> str:
     """Train; return the run directory. Every check that can fail runs before that directory exists."""
     check_args(args)
     # None without --resume; a checkpoint from before these flags ran with the entropy bonus, the decoders in the actor
-    # loss, and neither --decoder-actor-weight nor --decoder-sample
+    # loss, and none of --decoder-actor-weight, --decoder-sample, --decoder-residual
     checkpoint = resume_checkpoint(
         args,
         load_checkpoint,
@@ -638,6 +666,7 @@ def main(args: Args) -> str:
             ("actor_trains_decoders", True),
             ("decoder_actor_weight", 0.0),
             ("decoder_sample", False),
+            ("decoder_residual", False),
         ),
     )
     device = seed_everything(args)
@@ -647,7 +676,9 @@ def main(args: Args) -> str:
     latent = LatentLayout(env.unwrapped.layout, args.observability, args.latent_agent_dim, args.latent_shared_dim, device)
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy = Policy(latent, args.hidden_dim).to(device)
-    model = LatentActionModel(latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim, args.decoder_std).to(device)
+    model = LatentActionModel(
+        latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim, args.decoder_std, args.decoder_residual
+    ).to(device)
     shared_noise = SharedNoise(episode_seed(args.seed, 2, 0), device)  # stream 2: the agents' common noise
     qf1 = SoftQNetwork(env, args.hidden_dim).to(device)
     qf2 = SoftQNetwork(env, args.hidden_dim).to(device)

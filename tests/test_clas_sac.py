@@ -422,10 +422,51 @@ def test_decoder_actor_loss_moves_the_decoded_actions_towards_higher_q_and_leave
     assert all(p.grad is None for p in policy.parameters())  # nor into the policies: v is held fixed
 
 
+def test_residual_decoders_start_as_the_identity_on_v_i_and_learn_a_correction():
+    torch.manual_seed(0)
+    latent = clas_sac.LatentLayout(LAYOUT, "partial", latent_agent_dim=None)  # v_1: 3, v_2: 2 entries, as u_1, u_2
+    model = clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, 32, 32, 0.1, residual=True)
+    plain = clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, 32, 32, 0.1)
+    obs, v = torch.randn(128, OBS_DIM), torch.rand(128, latent.latent_dim) * 1.8 - 0.9
+    own = v[:, torch.cat(latent.agent_latent)]  # [v_1, v_2], in action order
+    assert torch.allclose(model.decode_mean(obs, v), own, atol=1e-6)  # u_i = v_i, whatever o and v_c
+    assert (plain.decode_mean(obs, v) - own).abs().mean() > 0.1
+    # the ELBO trains the correction: actions that are not the identity of anything (u_1 depends on o_c) get fitted
+    actions = torch.tanh(obs[:, :ACT_DIM] + obs[:, 10:11])
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(100):
+        reconstruction, kl, _ = model.elbo_terms(obs, actions)
+        loss = clas_sac.elbo_loss(reconstruction, kl, 1.0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] - 10
+    assert (model.decode_mean(obs, v) - own).abs().mean() > 0.01  # no longer the identity
+    with pytest.raises(ValueError, match="--decoder-residual needs each v_i as large as u_i"):
+        small = clas_sac.LatentLayout(LAYOUT, "partial", latent_agent_dim=1)  # v_i of 1 entry for 3 and 2 actions
+        clas_sac.LatentActionModel(small, OBS_DIM, ACT_DIM, 32, 32, residual=True)
+
+
 def test_the_decoder_flags_run_and_reject_bad_values(tmp_path):
     for flags in (dict(decoder_sample=True), dict(decoder_actor_weight=1.0)):
         run_dir = clas_sac.main(tiny_args(tmp_path, **flags))
         assert "losses/actor_loss" in scalars(run_dir, without=())
+    # --decoder-residual: a run, and its checkpoint acts as the run's own modules did (the flag read back from it)
+    run_dir = clas_sac.main(tiny_args(tmp_path, decoder_residual=True, latent_agent_dim=None, save_model=True))
+    checkpoint = clas_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"))
+    env = gym.make(helpers.TOY)
+    policy, model = clas_sac.acting_modules(checkpoint, env)
+    assert model.residual
+    plain = dict(checkpoint, args=dict(checkpoint["args"], decoder_residual=False))
+    obs = torch.as_tensor(env.reset(seed=0)[0]).unsqueeze(0)
+    with torch.no_grad():
+        v, u = clas_sac.act(policy, model, obs, deterministic=True)
+        assert not torch.allclose(clas_sac.act(*clas_sac.acting_modules(plain, env), obs, deterministic=True)[1], u)
+    env.close()
+    with pytest.raises(ValueError, match="--latent-agent-dim None\\), got --observability partial --latent-agent-dim 3"):
+        clas_sac.main(tiny_args(tmp_path, decoder_residual=True))
     with pytest.raises(ValueError, match="--decoder-actor-weight must be >= 0, got -1"):
         clas_sac.main(tiny_args(tmp_path, decoder_actor_weight=-1.0))
     with pytest.raises(ValueError, match="pick one"):
