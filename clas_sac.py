@@ -393,9 +393,12 @@ class LatentActionModel(nn.Module):
         self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
         self.residual = residual
         if residual and (
-            latent.agent_latent is None or [len(v) for v in latent.agent_latent] != [s.stop - s.start for s in latent.act_slices]
+            latent.agent_latent is None
+            or [len(v) for v in latent.agent_latent] != [s.stop - s.start for s in latent.act_slices]
         ):
-            raise ValueError("--decoder-residual needs each v_i as large as u_i: --observability partial, --latent-agent-dim None")
+            raise ValueError(
+                "--decoder-residual needs each v_i as large as u_i: --observability partial, --latent-agent-dim None"
+            )
         self.encoder = GaussianMLP(obs_dim + act_dim, latent.latent_dim, hidden_dim, 3)
         self.decoders = nn.ModuleList(
             GaussianMLP(len(o) + len(v), s.stop - s.start, hidden_dim, 3)
