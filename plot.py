@@ -8,6 +8,8 @@
         --reference results/robosuite-benchmark/published_rlkit_sac.csv
     python plot.py results/four-arm-lift --at-steps 100000 200000 --window 12500 \
         --baselines results/four-arm-lift/baselines.csv --compare clas_sac:sac_single   # Welch's 95% interval
+    python plot.py results --tasks dual-arm-lift four-arm-lift --algos sac_single dual-arm-lift/clas_sac_warmup5k \
+        --baselines "results/{task}/baselines.csv"   # two task folders side by side, each with its own runs
 
 Every run directory `{env}__{exp_name}__{seed}__{time}` (as the scripts name them) is one seed of the line (task,
 algorithm); those holding `INCOMPLETE` are skipped unless `--include-incomplete`. A folder of `{algo}_seed{k}.csv`
@@ -72,19 +74,25 @@ class Args:
     """the window of --at-steps, in environment steps (0: the value logged at T itself)"""
     decimals: int = 1
     """decimals of the --at-steps table (2 or 3 for success rates)"""
+    dpi: int = 150
+    """the PNG's resolution in dots per inch (the PDF is vector graphics); the figure's size in inches stays"""
     max_step: int | None = None
     """draw steps up to this one only, the reference's included (None: all)"""
     hline: tuple[str, ...] = ()
     """horizontal lines in every panel, each LABEL=VALUE, e.g. "uniform random actions=195.6" (a baseline's return)"""
     baselines: str | None = None
     """a CSV of untrained policies (`evaluate.py --baselines`: policy, seed, mean_return, success_rate): a line per
-    policy in every panel (mean over its seeds) and its rows in the --at-steps table, the same at every step"""
+    policy in every panel (mean over its seeds) and its rows in the --at-steps table, the same at every step; with
+    {task} in the path, e.g. "results/{task}/baselines.csv", each task's own CSV, in its panel only"""
+    tasks: tuple[str, ...] = ()
+    """draw only these tasks, a panel each in this order, e.g. four task folders of CSVs under RUNS_DIR=results
+    (empty: every task, sorted)"""
     algos: tuple[str, ...] = ()
-    """keep only these algorithms (their exp names, e.g. clas_sac_warmup5k), leaving out a folder's other curves
-    (empty: all)"""
+    """keep only these algorithms (their exp names, e.g. clas_sac_warmup5k), leaving out a folder's other curves; a
+    TASK/ALGO entry keeps ALGO in that task only, e.g. dual-arm-lift/clas_sac_warmup5k (empty: all)"""
     seeds: tuple[str, ...] = ()
     """keep only these seeds of an algorithm, each ALGO=S,S,... (e.g. clas_sac=3,4,5,6,7: the seeds run after its
-    settings were chosen on seeds 1 and 2); the other algorithms keep all theirs"""
+    settings were chosen on seeds 1 and 2), or TASK/ALGO=S,S,... in that task only; the others keep all theirs"""
     compare: tuple[str, ...] = ()
     """pairs A:B of algorithms, e.g. clas_sac:sac_single: the --at-steps table adds, per task and step, A's mean minus
     B's with Welch's 95% interval over the seeds' window means"""
@@ -283,8 +291,14 @@ def welch_interval(a, b, confidence=0.95):
     return float(diff), float(diff - half), float(diff + half)
 
 
+def names_line(entry, run):
+    """Whether an --algos or --seeds entry, ALGO or TASK/ALGO, names the run's line."""
+    task, sep, algo = entry.rpartition("/")
+    return algo == run.algo and (not sep or task == run.task)
+
+
 def parse_seeds(texts):
-    """{algo: {seed, ...}} from ALGO=S,S,... strings; SystemExit naming a bad one."""
+    """{entry: {seed, ...}} from ALGO=S,S,... or TASK/ALGO=S,S,... strings; SystemExit naming a bad one."""
     kept = {}
     for text in texts:
         algo, sep, seeds = text.partition("=")
@@ -332,8 +346,8 @@ def parse_compare(texts):
 
 def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1, baselines=None, compare=()):
     """Markdown: per line and step T, each seed's window mean and the mean over seeds with its range; `baselines`
-    ({policy: {seed: value}}) as lines that hold one value at every step; for each (A, B) of `compare` and each task
-    holding both, A's mean minus B's with Welch's 95% interval."""
+    ({line name: {seed: value}}) as lines that hold one value at every step; for each (A, B) of `compare` and each
+    task holding both, A's mean minus B's with Welch's 95% interval."""
     lines_of = {}
     for run in runs:
         if run.steps is not None and (run.task, run.algo) in curves:
@@ -341,8 +355,8 @@ def at_steps_table(curves, runs, reference, at_steps, window, label, decimals=1,
     if reference is not None:
         lines_of[label] = reference
     steps = np.array(sorted(at_steps))
-    for policy, seeds in (baselines or {}).items():  # one value, "logged" at every step of the table
-        lines_of[f"{policy} actions"] = {seed: (steps, np.full(len(steps), v)) for seed, v in seeds.items()}
+    for name, seeds in (baselines or {}).items():  # one value, "logged" at every step of the table
+        lines_of[name] = {seed: (steps, np.full(len(steps), v)) for seed, v in seeds.items()}
     what = f"mean over ({'T - ' + str(window) if window else 'T'}, T]" if window else "the value logged at T"
     header = ["curve", "seed", *(str(t) for t in at_steps)]
     out = [
@@ -535,15 +549,21 @@ def plot(
     max_step=None,
     hlines=(),
     smooth=1,
+    tasks=None,
+    task_hlines=None,
+    dpi=150,
 ):
     """Draw one panel per task (side by side), one line per algorithm; write `{out}.png` and `{out}.pdf`.
     `reference`: {seed: (steps, values)}, drawn as its mean over seeds with a min-max band.
-    `hlines`: [(label, value)], horizontal lines in every panel. `smooth`: the trailing mean the curves went through
-    (for the title). A rate's band (a key ending in success_rate) is clipped to [0, 1]; legends sit below the panels.
+    `hlines`: [(label, value)], horizontal lines in every panel; `task_hlines`: {task: [(label, value)]}, in that
+    task's panel only. `smooth`: the trailing mean the curves went through (for the title). `tasks`: the panels'
+    order (None: sorted). `dpi`: the PNG's resolution. A rate's band (a key ending in success_rate) is clipped to
+    [0, 1]; legends sit below the panels.
 
     Returns the figure (still open, for inspection; close it with plt.close).
     """
-    tasks = sorted({task for task, _ in curves})
+    drawn = {task for task, _ in curves}
+    tasks = [task for task in tasks if task in drawn] if tasks else sorted(drawn)
     algos = sorted({algo for _, algo in curves})
     colors = {algo: f"C{i % 10}" for i, algo in enumerate(algos)}  # one colour per algorithm in every panel
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
@@ -582,7 +602,7 @@ def plot(
                     label=f"{reference_label} ({len(reference)} seeds, min-max)",
                 )
                 ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color="0.5", alpha=0.2, linewidth=0)
-        for k, (label, value) in enumerate(hlines):
+        for k, (label, value) in enumerate([*hlines, *(task_hlines or {}).get(task, [])]):
             ax.axhline(value, color=f"{0.2 + 0.25 * (k % 3):.2f}", linestyle=":", linewidth=1, label=label)
         ax.set_title(task, fontsize="medium")
         ax.set_xlabel("environment steps")
@@ -607,7 +627,7 @@ def plot(
         extra = [suptitle, *(ax.get_legend() for ax in fig.axes)]
         atomic_write(
             f"{out}.{suffix}",
-            lambda f, fmt=suffix: fig.savefig(f, format=fmt, dpi=150, bbox_inches="tight", bbox_extra_artists=extra),
+            lambda f, fmt=suffix: fig.savefig(f, format=fmt, dpi=dpi, bbox_inches="tight", bbox_extra_artists=extra),
         )
     return fig
 
@@ -628,16 +648,21 @@ def main(args):
     runs, skipped = (csv_runs, []) if csv_runs else load_runs(args.runs_dir, args.key, args.include_incomplete)
     for message in skipped:
         print(f"skipped {message}")
+    present = sorted({run.task for run in runs})
+    unknown = [task for task in args.tasks if task not in present]
+    if runs and unknown:
+        raise SystemExit(f"plot.py: --tasks {unknown[0]!r} has no run in {args.runs_dir!r}; it has: {', '.join(present)}")
+    runs = [run for run in runs if not args.tasks or run.task in args.tasks]
     present = sorted({run.algo for run in runs})
-    unknown = [algo for algo in args.algos if algo not in present]
+    unknown = [entry for entry in args.algos if not any(names_line(entry, run) for run in runs)]
     if runs and unknown:
         raise SystemExit(f"plot.py: --algos {unknown[0]!r} has no run in {args.runs_dir!r}; it has: {', '.join(present)}")
     kept = parse_seeds(args.seeds)
-    runs = [run for run in runs if (not args.algos or run.algo in args.algos)]
+    runs = [run for run in runs if not args.algos or any(names_line(entry, run) for entry in args.algos)]
     if args.also and not csv_runs:
         raise SystemExit(f"plot.py: --also joins CSV folders; {args.runs_dir!r} holds no {{algo}}_seed{{k}}.csv")
     runs = add_also(runs, args.also, args.key)  # after --algos: an algorithm named by --also is always kept
-    runs = [run for run in runs if run.algo not in kept or run.seed in kept[run.algo]]
+    runs = [run for run in runs if all(run.seed in seeds for entry, seeds in kept.items() if names_line(entry, run))]
     if not runs:
         raise SystemExit(f"plot.py: no usable run directories in {args.runs_dir!r}")
     if all(run.steps is None for run in runs):
@@ -654,9 +679,19 @@ def main(args):
 
     hlines = parse_hlines(args.hline)
     compare = parse_compare(args.compare)
-    baselines = load_baselines(args.baselines, args.key) if args.baselines else None
-    for policy, seeds in (baselines or {}).items():
-        hlines.append((f"{policy} actions ({len(seeds)} seeds)", float(np.mean(list(seeds.values())))))
+    sources = {None: args.baselines} if args.baselines else {}  # {task (None: every panel): baselines CSV}
+    if args.baselines and "{task}" in args.baselines:
+        sources = {task: args.baselines.replace("{task}", task) for task in sorted({task for task, _ in curves})}
+    baselines, task_hlines = {}, {}  # the table's lines {name: {seed: value}}; the panels' {task: [(label, value)]}
+    for task, path in sources.items():
+        if task is not None and not os.path.exists(path):
+            print(f"skipped the baselines of {task}: no {path}")
+            continue
+        for policy, seeds in load_baselines(path, args.key).items():
+            baselines[f"{policy} actions" if task is None else f"{task} / {policy} actions"] = seeds
+            mean = float(np.mean(list(seeds.values())))
+            task_hlines.setdefault(task, []).append((f"{policy} actions ({len(seeds)} seeds)", mean))
+    hlines += task_hlines.pop(None, [])
     out = args.out or os.path.join(args.runs_dir, "rewards")
     reference = load_reference(args.reference, args.reference_columns) if args.reference else None
     plt.close(
@@ -672,6 +707,9 @@ def main(args):
             args.max_step,
             hlines,
             args.smooth,
+            args.tasks or None,
+            task_hlines,
+            args.dpi,
         )
     )
     if args.at_steps:

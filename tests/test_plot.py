@@ -6,6 +6,7 @@ pytest tests/test_plot.py
 import csv
 import math
 import os
+from dataclasses import replace
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -31,6 +32,11 @@ SLOPE = {"clas_sac": 3.0, "sac_single": 6.0}
 
 def read(path):
     with open(path) as f:
+        return f.read()
+
+
+def read_bytes(path):
+    with open(path, "rb") as f:
         return f.read()
 
 
@@ -487,3 +493,60 @@ def test_each_runs_best_and_last_value_are_listed_beside_each_other(tmp_path):
     summary = read(tmp_path / "rewards_summary.md")
     assert "| peg | sac_single | 1 | 9 | 20 | 2 | 30 |" in summary
     assert "| peg | sac_single | 2 | 3 | 30 | 3 | 30 |" in summary
+
+
+def test_tasks_draw_a_panel_per_task_folder_in_order_each_with_its_own_runs_and_baselines(tmp_path, monkeypatch):
+    results = tmp_path / "results"
+
+    def write(task, name, text):
+        (results / task).mkdir(parents=True, exist_ok=True)
+        (results / task / name).write_text(text)
+
+    for task, algo, seed in (
+        ("peg", "clas_sac", 1),  # left out by --seeds peg/clas_sac=3
+        ("peg", "clas_sac", 3),
+        ("peg", "sac_single", 1),
+        ("lift", "clas_sac", 1),  # left out: --algos names clas_sac in peg only
+        ("lift", "clas_sac_warmup5k", 21),
+        ("lift", "sac_single", 1),
+        ("lift-controls", "clas_sac_warmup5k", 11),  # a task not asked for
+    ):
+        write(task, f"{algo}_seed{seed}.csv", f"step,episodic_return,success_rate\n10,{seed},0\n20,{seed + 1},0\n")
+    header = "policy,seed,episodes,mean_return,std_return,success_rate\n"
+    write("peg", "baselines.csv", header + "random,1,5,190,0,0\nrandom,2,5,210,0,0\nzero,1,5,250,0,0\nzero,2,5,254,0,0\n")
+    write("lift", "baselines.csv", header + "random,1,5,0.5,0,0\nrandom,2,5,1.5,0,0\n")
+    close, figures = plt.close, []
+    monkeypatch.setattr(plot.plt, "close", figures.append)  # keep main's figure open to look at it
+    args = plot.Args(
+        str(results),
+        tasks=("peg", "lift"),
+        algos=("sac_single", "peg/clas_sac", "lift/clas_sac_warmup5k"),
+        seeds=("peg/clas_sac=3",),
+        baselines=str(results / "{task}" / "baselines.csv"),
+        at_steps=(20,),
+        out=str(tmp_path / "fig"),
+    )
+    plot.main(args)
+    (fig,) = figures
+    try:
+        assert [ax.get_title() for ax in fig.axes] == ["peg", "lift"]  # --tasks' order, not sorted
+        legends = [[t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes]
+        assert legends == [
+            ["clas_sac (1 seed)", "sac_single (1 seed)", "random actions (2 seeds)", "zero actions (2 seeds)"],
+            ["clas_sac_warmup5k (1 seed)", "sac_single (1 seed)", "random actions (2 seeds)"],
+        ]
+        np.testing.assert_allclose(fig.axes[0].get_lines()[0].get_ydata(), [3.0, 4.0])  # clas_sac's seed 3 alone
+        levels = [{line.get_label(): line.get_ydata()[0] for line in ax.get_lines()} for ax in fig.axes]
+        assert levels[0]["random actions (2 seeds)"] == 200.0 and levels[0]["zero actions (2 seeds)"] == 252.0
+        assert levels[1]["random actions (2 seeds)"] == 1.0  # each panel its own task's baselines
+    finally:
+        close(fig)
+    table = read(tmp_path / "fig_at_steps.md")
+    assert "| peg / clas_sac | 3 | 4.0 |" in table and "| peg / clas_sac | 1 |" not in table
+    assert "| lift / random actions | mean of 2 | 1.0 (0.5-1.5) |" in table and "| peg / zero actions | 1 | 250.0 |" in table
+    assert "lift / clas_sac |" not in table and "lift-controls" not in table
+    plot.main(replace(args, dpi=50, out=str(tmp_path / "small")))
+    width = [int.from_bytes(read_bytes(tmp_path / f"{name}.png")[16:20], "big") for name in ("fig", "small")]
+    assert width[1] == pytest.approx(width[0] / 3, rel=0.02)  # --dpi 50 against the default 150, the same inches
+    with pytest.raises(SystemExit, match="--tasks 'nope' has no run .* it has: lift, lift-controls, peg"):
+        plot.main(replace(args, tasks=("nope",)))
