@@ -391,7 +391,6 @@ class LatentActionModel(nn.Module):
         super().__init__()
         self.latent = latent
         self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
-        self.residual = residual
         if residual and (
             latent.agent_latent is None
             or [len(v) for v in latent.agent_latent] != [s.stop - s.start for s in latent.act_slices]
@@ -404,6 +403,8 @@ class LatentActionModel(nn.Module):
             GaussianMLP(len(o) + len(v), s.stop - s.start, hidden_dim, 3)
             for o, v, s in zip(latent.decoder_obs, latent.decoder_latent, latent.act_slices)
         )
+        # --decoder-residual: [v_1, ..., v_N]'s entries of v, one index for the whole gather at every decode
+        self.own_latent = torch.cat(latent.agent_latent) if residual else None
         if residual:  # the correction starts at zero: u_i = v_i before any training
             for decoder in self.decoders:
                 nn.init.zeros_(decoder.net[-1].weight)
@@ -411,6 +412,11 @@ class LatentActionModel(nn.Module):
         self.priors = nn.ModuleList(
             GaussianMLP(len(o), size, prior_hidden_dim, 2) for o, size in zip(latent.policy_obs, latent.policy_sizes)
         )
+
+    @property
+    def residual(self):
+        """Whether the decoders are residual (--decoder-residual)."""
+        return self.own_latent is not None
 
     def decode(self, obs, v):
         """Pre-tanh mean and log-std of the joint action u, agents' parts in action order."""
@@ -420,8 +426,7 @@ class LatentActionModel(nn.Module):
         ]
         mean, log_std = torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
         if self.residual:  # --decoder-residual: v_i's own pre-tanh value plus the correction (clamped as actions are)
-            own = torch.cat([v[:, index] for index in self.latent.agent_latent], 1)
-            mean = mean + torch.atanh(own.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS))
+            mean = mean + torch.atanh(v[:, self.own_latent].clamp(-1 + ATANH_EPS, 1 - ATANH_EPS))
         if self.decoder_log_std is not None:  # --decoder-std: a fixed likelihood width, see Args
             log_std = torch.full_like(mean, self.decoder_log_std)
         return mean, log_std
