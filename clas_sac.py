@@ -391,12 +391,12 @@ class LatentActionModel(nn.Module):
         super().__init__()
         self.latent = latent
         self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
-        if residual and (
-            latent.agent_latent is None
-            or [len(v) for v in latent.agent_latent] != [s.stop - s.start for s in latent.act_slices]
-        ):
+        u_sizes = [s.stop - s.start for s in latent.act_slices]
+        v_sizes = None if latent.agent_latent is None else [len(v) for v in latent.agent_latent]
+        if residual and v_sizes != u_sizes:  # the one check of --decoder-residual's sizes (full observability: no v_i)
             raise ValueError(
-                "--decoder-residual needs each v_i as large as u_i: --observability partial, --latent-agent-dim None"
+                "--decoder-residual needs each v_i as large as u_i (--observability partial, --latent-agent-dim None or "
+                f"at least each agent's action size): got v_i sizes {v_sizes} for u_i sizes {u_sizes}"
             )
         self.encoder = GaussianMLP(obs_dim + act_dim, latent.latent_dim, hidden_dim, 3)
         self.decoders = nn.ModuleList(
@@ -645,11 +645,6 @@ def check_args(args):
         raise ValueError(f"need --kl-weight >= 0 and --model-lr > 0, got {args.kl_weight}, {args.model_lr}")
     if args.decoder_actor_weight < 0:
         raise ValueError(f"--decoder-actor-weight must be >= 0, got {args.decoder_actor_weight}")
-    if args.decoder_residual and (args.observability != "partial" or args.latent_agent_dim is not None):
-        raise ValueError(
-            f"--decoder-residual needs each v_i as large as u_i (--observability partial, --latent-agent-dim None), "
-            f"got --observability {args.observability} --latent-agent-dim {args.latent_agent_dim}"
-        )
     if args.decoder_actor_weight > 0 and args.actor_trains_decoders:
         raise ValueError(
             "--decoder-actor-weight and --actor-trains-decoders both send the actor's gradient into the decoders: pick one"

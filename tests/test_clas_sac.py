@@ -444,9 +444,12 @@ def test_residual_decoders_start_as_the_identity_on_v_i_and_learn_a_correction()
         losses.append(loss.item())
     assert losses[-1] < losses[0] - 10
     assert (model.decode_mean(obs, v) - own).abs().mean() > 0.01  # no longer the identity
-    with pytest.raises(ValueError, match="--decoder-residual needs each v_i as large as u_i"):
+    with pytest.raises(ValueError, match=r"got v_i sizes \[1, 1\] for u_i sizes \[3, 2\]"):
         small = clas_sac.LatentLayout(LAYOUT, "partial", latent_agent_dim=1)  # v_i of 1 entry for 3 and 2 actions
         clas_sac.LatentActionModel(small, OBS_DIM, ACT_DIM, 32, 32, residual=True)
+    # v_i at least u_i's size is the same latent as None (min(size, u_i's)): accepted
+    large = clas_sac.LatentLayout(LAYOUT, "partial", latent_agent_dim=3)
+    assert clas_sac.LatentActionModel(large, OBS_DIM, ACT_DIM, 32, 32, residual=True).residual
 
 
 def test_the_decoder_flags_run_and_reject_bad_values(tmp_path):
@@ -465,8 +468,10 @@ def test_the_decoder_flags_run_and_reject_bad_values(tmp_path):
         v, u = clas_sac.act(policy, model, obs, deterministic=True)
         assert not torch.allclose(clas_sac.act(*clas_sac.acting_modules(plain, env), obs, deterministic=True)[1], u)
     env.close()
-    with pytest.raises(ValueError, match="--latent-agent-dim None\\), got --observability partial --latent-agent-dim 3"):
-        clas_sac.main(tiny_args(tmp_path, decoder_residual=True))
+    with pytest.raises(ValueError, match=r"got v_i sizes \[1, 1\] for u_i sizes \[2, 2\]"):  # the toy task: 2 actions an arm
+        clas_sac.main(tiny_args(tmp_path, decoder_residual=True, latent_agent_dim=1))
+    with pytest.raises(ValueError, match="got v_i sizes None"):
+        clas_sac.main(tiny_args(tmp_path, decoder_residual=True, observability="full"))
     with pytest.raises(ValueError, match="--decoder-actor-weight must be >= 0, got -1"):
         clas_sac.main(tiny_args(tmp_path, decoder_actor_weight=-1.0))
     with pytest.raises(ValueError, match="pick one"):
