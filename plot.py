@@ -93,6 +93,10 @@ class Args:
     seeds: tuple[str, ...] = ()
     """keep only these seeds of an algorithm, each ALGO=S,S,... (e.g. clas_sac=3,4,5,6,7: the seeds run after its
     settings were chosen on seeds 1 and 2), or TASK/ALGO=S,S,... in that task only; the others keep all theirs"""
+    rename: tuple[str, ...] = ()
+    """draw and tabulate an algorithm's runs under another name, each ALGO=NAME or TASK/ALGO=NAME (after --algos and
+    --seeds), e.g. four-arm-lift/clas_sac_warmup5k=clas_sac: one method's line keeps one colour and legend name across
+    panels whose runs carry different exp names"""
     compare: tuple[str, ...] = ()
     """pairs A:B of algorithms, e.g. clas_sac:sac_single: the --at-steps table adds, per task and step, A's mean minus
     B's with Welch's 95% interval over the seeds' window means"""
@@ -309,6 +313,26 @@ def parse_seeds(texts):
         if not sep or not algo or kept[algo] is None:
             raise SystemExit(f"plot.py: bad --seeds {text!r}: expected ALGO=S,S,..., e.g. clas_sac=3,4,5")
     return kept
+
+
+def rename_runs(runs, texts):
+    """`runs` with each ALGO=NAME or TASK/ALGO=NAME entry's runs renamed NAME; SystemExit naming a bad entry, or one
+    that names no run or makes two runs of one task, name and seed."""
+    for text in texts:
+        entry, sep, name = text.partition("=")
+        if not sep or not entry or not name:
+            raise SystemExit(f"plot.py: bad --rename {text!r}: expected ALGO=NAME, e.g. clas_sac_warmup5k=clas_sac")
+        if not any(names_line(entry, run) for run in runs):
+            raise SystemExit(f"plot.py: --rename {text!r}: no run of {entry!r} is drawn")
+        runs = [replace(run, algo=name) if names_line(entry, run) else run for run in runs]
+    seen = {}
+    for run in runs:
+        if seen.setdefault((run.task, run.algo, run.seed), run.path) != run.path:
+            raise SystemExit(
+                f"plot.py: --rename makes two {run.algo} seed {run.seed} runs in {run.task}: "
+                f"{seen[run.task, run.algo, run.seed]} and {run.path}"
+            )
+    return runs
 
 
 def add_also(runs, texts, key):
@@ -663,6 +687,7 @@ def main(args):
         raise SystemExit(f"plot.py: --also joins CSV folders; {args.runs_dir!r} holds no {{algo}}_seed{{k}}.csv")
     runs = add_also(runs, args.also, args.key)  # after --algos: an algorithm named by --also is always kept
     runs = [run for run in runs if all(run.seed in seeds for entry, seeds in kept.items() if names_line(entry, run))]
+    runs = rename_runs(runs, args.rename)
     if not runs:
         raise SystemExit(f"plot.py: no usable run directories in {args.runs_dir!r}")
     if all(run.steps is None for run in runs):

@@ -550,3 +550,19 @@ def test_tasks_draw_a_panel_per_task_folder_in_order_each_with_its_own_runs_and_
     assert width[1] == pytest.approx(width[0] / 3, rel=0.02)  # --dpi 50 against the default 150, the same inches
     with pytest.raises(SystemExit, match="--tasks 'nope' has no run .* it has: lift, lift-controls, peg"):
         plot.main(replace(args, tasks=("nope",)))
+    # --rename: the lift's clas_sac_warmup5k drawn as clas_sac, one colour for CLAS in both panels
+    plot.main(replace(args, rename=("lift/clas_sac_warmup5k=clas_sac",), out=str(tmp_path / "renamed")))
+    fig = figures[-1]
+    try:
+        lines = [{line.get_label(): line.get_color() for line in ax.get_lines()} for ax in fig.axes]
+        assert lines[1]["clas_sac (1 seed)"] == lines[0]["clas_sac (1 seed)"] != lines[0]["sac_single (1 seed)"]
+        np.testing.assert_allclose(fig.axes[1].get_lines()[0].get_ydata(), [21.0, 22.0])  # the warm-up's seed 21
+    finally:
+        close(fig)
+    assert "| lift / clas_sac | 21 | 22.0 |" in read(tmp_path / "renamed_at_steps.md")
+    with pytest.raises(SystemExit, match="bad --rename 'clas_sac'"):
+        plot.main(replace(args, rename=("clas_sac",)))
+    with pytest.raises(SystemExit, match="--rename 'lift/clas_sac=x': no run of 'lift/clas_sac' is drawn"):
+        plot.main(replace(args, rename=("lift/clas_sac=x",)))  # --algos left lift's clas_sac out
+    with pytest.raises(SystemExit, match="--rename makes two x seed 1 runs in peg"):
+        plot.main(replace(args, rename=("peg/clas_sac=x", "sac_single=x"), seeds=()))
