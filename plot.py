@@ -316,8 +316,8 @@ def parse_seeds(texts):
 
 
 def rename_runs(runs, texts):
-    """`runs` with each ALGO=NAME or TASK/ALGO=NAME entry's runs renamed NAME; SystemExit naming a bad entry, or one
-    that names no run or makes two runs of one task, name and seed."""
+    """`runs` with each ALGO=NAME or TASK/ALGO=NAME entry's runs renamed NAME; SystemExit naming a bad entry or one
+    that names no run."""
     for text in texts:
         entry, sep, name = text.partition("=")
         if not sep or not entry or not name:
@@ -325,25 +325,32 @@ def rename_runs(runs, texts):
         if not any(names_line(entry, run) for run in runs):
             raise SystemExit(f"plot.py: --rename {text!r}: no run of {entry!r} is drawn")
         runs = [replace(run, algo=name) if names_line(entry, run) else run for run in runs]
+    return runs
+
+
+def check_one_run_per_seed(runs):
+    """`runs`, or SystemExit naming two runs of one task, algorithm and seed (two run directories of a seed, a CSV that
+    --also repeats, or a --rename that merges two names): tables key by seed and CSVs are named by it, so one would
+    silently replace the other."""
     seen = {}
     for run in runs:
-        if seen.setdefault((run.task, run.algo, run.seed), run.path) != run.path:
+        first = seen.setdefault((run.task, run.algo, run.seed), run.path)
+        if first != run.path:
             raise SystemExit(
-                f"plot.py: --rename makes two {run.algo} seed {run.seed} runs in {run.task}: "
-                f"{seen[run.task, run.algo, run.seed]} and {run.path}"
+                f"plot.py: two {run.algo} seed {run.seed} runs in {run.task}: {first} and {run.path}; "
+                "keep one (move the other out, or change --also, --rename or --seeds)"
             )
     return runs
 
 
 def add_also(runs, texts, key):
     """`runs` (CSV runs of one task) and each ALGO=FOLDER's `{ALGO}_seed{k}.csv` runs as that task; SystemExit naming a
-    bad entry or a run given twice."""
+    bad entry."""
     if not texts:
         return runs
     tasks = sorted({run.task for run in runs})
     if len(tasks) != 1:
         raise SystemExit(f"plot.py: --also joins one task's CSV folder; RUNS_DIR holds CSVs of {len(tasks)} tasks")
-    seen = {(run.algo, run.seed): run.path for run in runs}
     for text in texts:
         algo, sep, folder = text.partition("=")
         if not sep or not algo or not os.path.isdir(folder):
@@ -351,11 +358,7 @@ def add_also(runs, texts, key):
         found = [run for run in load_csv_runs(folder, key) if run.algo == algo]
         if not found:
             raise SystemExit(f"plot.py: --also {text!r}: no {algo}_seed{{k}}.csv in {folder!r}")
-        for run in found:
-            if (algo, run.seed) in seen:
-                raise SystemExit(f"plot.py: --also {text!r}: {run.path} repeats {seen[algo, run.seed]}")
-            seen[algo, run.seed] = run.path
-            runs.append(replace(run, task=tasks[0]))
+        runs += [replace(run, task=tasks[0]) for run in found]
     return runs
 
 
@@ -663,7 +666,7 @@ def main(args):
         runs, skipped = load_runs(args.runs_dir, args.key, args.include_incomplete)
         for message in skipped:
             print(f"skipped {message}")
-        paths = export_csv(runs, args.export_csv)
+        paths = export_csv(check_one_run_per_seed(runs), args.export_csv)
         if not paths:
             raise SystemExit(f"plot.py: no run in {args.runs_dir!r} logged eval/episodic_return")
         print("wrote " + ", ".join(paths))
@@ -687,7 +690,7 @@ def main(args):
         raise SystemExit(f"plot.py: --also joins CSV folders; {args.runs_dir!r} holds no {{algo}}_seed{{k}}.csv")
     runs = add_also(runs, args.also, args.key)  # after --algos: an algorithm named by --also is always kept
     runs = [run for run in runs if all(run.seed in seeds for entry, seeds in kept.items() if names_line(entry, run))]
-    runs = rename_runs(runs, args.rename)
+    runs = check_one_run_per_seed(rename_runs(runs, args.rename))
     if not runs:
         raise SystemExit(f"plot.py: no usable run directories in {args.runs_dir!r}")
     if all(run.steps is None for run in runs):

@@ -6,6 +6,7 @@ pytest tests/test_plot.py
 import csv
 import math
 import os
+import re
 from dataclasses import replace
 
 import matplotlib.pyplot as plt
@@ -169,6 +170,24 @@ def test_incomplete_and_unparseable_runs_are_skipped_and_reported(tmp_path, caps
 
     rows = plot.main(plot.Args(runs_dir, out=str(tmp_path / "out"), include_incomplete=True))
     assert (rows[0]["seeds"], rows[0]["final_mean"]) == (3, pytest.approx((1 + 2 + 100) / 3))
+
+
+def test_two_run_directories_of_one_seed_are_an_error_naming_both_when_plotting_and_exporting(tmp_path):
+    runs_dir = str(tmp_path / "runs")
+    first = write_run(runs_dir, "dual-arm-lift__sac_single__1__1700000000", {"eval/episodic_return": [(0, 1.0)]})
+    write_run(runs_dir, "dual-arm-lift__sac_single__2__1700000000", {"eval/episodic_return": [(0, 2.0)]})
+    rerun = write_run(runs_dir, "dual-arm-lift__sac_single__1__1700009999", {"eval/episodic_return": [(0, 9.0)]}, True)
+    rows = plot.main(plot.Args(runs_dir, out=str(tmp_path / "out")))  # the INCOMPLETE rerun is skipped: no clash
+    assert (rows[0]["seeds"], rows[0]["final_mean"]) == (2, pytest.approx(1.5))
+    both = f"two sac_single seed 1 runs in dual-arm-lift: {first} and {rerun}; keep one"
+    with pytest.raises(SystemExit, match=re.escape(both)):
+        plot.main(plot.Args(runs_dir, out=str(tmp_path / "out"), include_incomplete=True))
+    template = str(tmp_path / "csv" / "{algo}_seed{seed}.csv")
+    with pytest.raises(SystemExit, match=re.escape(both)):  # one CSV path for both: the second would replace the first
+        plot.main(plot.Args(runs_dir, export_csv=template, include_incomplete=True))
+    assert not os.path.exists(tmp_path / "csv")
+    kept = plot.main(plot.Args(runs_dir, out=str(tmp_path / "out"), include_incomplete=True, seeds=("sac_single=2",)))
+    assert (kept[0]["seeds"], kept[0]["final_mean"]) == (1, pytest.approx(2.0))  # --seeds leaves the clash out
 
 
 def test_missing_key_is_an_error_naming_the_keys_that_exist(grid_dir, tmp_path):
@@ -454,7 +473,8 @@ def test_also_joins_another_folders_curves_as_the_task_and_compares_across_folde
     table = read(tmp_path / "a_at_steps.md")  # --algos picks RUNS_DIR's curves; --also's are kept beside them
     assert "clas_sac_warmup5k | mean of 2" in table and "sac_single | mean of 1" in table and "paperconfig" not in table
     write(controls, "clas_sac_paperconfig", 2, (0.0, 0.0))
-    with pytest.raises(SystemExit, match="clas_sac_paperconfig_seed2.csv repeats .*dual-arm-lift/clas_sac_paperconfig_seed2"):
+    twice = "two clas_sac_paperconfig seed 2 runs in dual-arm-lift: .*dual-arm-lift/clas_sac_paperconfig_seed2.csv and "
+    with pytest.raises(SystemExit, match=twice + ".*controls/clas_sac_paperconfig_seed2.csv"):
         plot.main(plot.Args(str(main), also=(f"clas_sac_paperconfig={controls}",), out=str(tmp_path / "r")))
     with pytest.raises(SystemExit, match="no sac_single_seed"):
         plot.main(plot.Args(str(main), also=(f"sac_single={controls}",), out=str(tmp_path / "r")))
@@ -564,5 +584,5 @@ def test_tasks_draw_a_panel_per_task_folder_in_order_each_with_its_own_runs_and_
         plot.main(replace(args, rename=("clas_sac",)))
     with pytest.raises(SystemExit, match="--rename 'lift/clas_sac=x': no run of 'lift/clas_sac' is drawn"):
         plot.main(replace(args, rename=("lift/clas_sac=x",)))  # --algos left lift's clas_sac out
-    with pytest.raises(SystemExit, match="--rename makes two x seed 1 runs in peg"):
+    with pytest.raises(SystemExit, match="two x seed 1 runs in peg: .* keep one"):
         plot.main(replace(args, rename=("peg/clas_sac=x", "sac_single=x"), seeds=()))
