@@ -197,6 +197,10 @@ class Args:
     the action space starts as the identity u_i = v_i and the decoders learn a correction from (o_i, o_c, v_i, v_c), a
     better-conditioned decoder (needs v_i as large as u_i: --latent-agent-dim None; results/four-arm-lift-clas-controls/
     RULE.md, A5)"""
+    decoder_correction_bound: float | None = None
+    """with --decoder-residual: the correction f_i is bounded as c tanh(f_i / c) for this c (pre-tanh units, slope 1 at
+    zero), so each decoded u_i stays within c of v_i before the tanh; None: unbounded (results/four-arm-lift-clas-
+    controls/RULE.md, A9)"""
 
 
 # ALGO LOGIC: initialize agent here:
@@ -387,9 +391,20 @@ class LatentActionModel(nn.Module):
     prior p_psi(v | o): one factor per policy, on that policy's observation, two hidden layers.
     """
 
-    def __init__(self, latent, obs_dim, act_dim, hidden_dim=256, prior_hidden_dim=256, decoder_std=None, residual=False):
+    def __init__(
+        self,
+        latent,
+        obs_dim,
+        act_dim,
+        hidden_dim=256,
+        prior_hidden_dim=256,
+        decoder_std=None,
+        residual=False,
+        correction_bound=None,
+    ):
         super().__init__()
         self.latent = latent
+        self.correction_bound = correction_bound  # --decoder-correction-bound, checked with residual below
         self.decoder_log_std = None if decoder_std is None else float(np.log(decoder_std))
         u_sizes = [s.stop - s.start for s in latent.act_slices]
         v_sizes = None if latent.agent_latent is None else [len(v) for v in latent.agent_latent]
@@ -398,6 +413,8 @@ class LatentActionModel(nn.Module):
                 "--decoder-residual needs each v_i as large as u_i (--observability partial, --latent-agent-dim None or "
                 f"at least each agent's action size): got v_i sizes {v_sizes} for u_i sizes {u_sizes}"
             )
+        if correction_bound is not None and not residual:
+            raise ValueError(f"--decoder-correction-bound={correction_bound} bounds the correction of --decoder-residual")
         self.encoder = GaussianMLP(obs_dim + act_dim, latent.latent_dim, hidden_dim, 3)
         self.decoders = nn.ModuleList(
             GaussianMLP(len(o) + len(v), s.stop - s.start, hidden_dim, 3)
@@ -425,6 +442,8 @@ class LatentActionModel(nn.Module):
             for decoder, o, lat in zip(self.decoders, self.latent.decoder_obs, self.latent.decoder_latent)
         ]
         mean, log_std = torch.cat([m for m, _ in parts], 1), torch.cat([s for _, s in parts], 1)
+        if self.correction_bound is not None:  # --decoder-correction-bound: |f_i| < c, the identity path kept dominant
+            mean = self.correction_bound * torch.tanh(mean / self.correction_bound)
         if self.residual:  # --decoder-residual: v_i's own pre-tanh value plus the correction (clamped as actions are)
             mean = mean + torch.atanh(v[:, self.own_latent].clamp(-1 + ATANH_EPS, 1 - ATANH_EPS))
         if self.decoder_log_std is not None:  # --decoder-std: a fixed likelihood width, see Args
@@ -614,6 +633,7 @@ def acting_modules(checkpoint, env, device="cpu"):
             args["hidden_dim"],
             args["decoder_std"],
             args.get("decoder_residual", False),  # a checkpoint from before the flag: plain decoders
+            args.get("decoder_correction_bound"),  # from before this flag: unbounded
         ).to(device),
     )
     policy.load_state_dict(checkpoint["policy"])
@@ -629,7 +649,17 @@ def check_args(args):
             f"--env {args.env!r} has no multi-agent layout: "
             f"CLAS needs one of the project's tasks {', '.join(envs.MULTI_AGENT_IDS)}"
         )
-    check_run_args(args, positive=("model_hidden_dim", "latent_agent_dim", "latent_shared_dim", "decoder_std", "target_kl"))
+    check_run_args(
+        args,
+        positive=(
+            "model_hidden_dim",
+            "latent_agent_dim",
+            "latent_shared_dim",
+            "decoder_std",
+            "target_kl",
+            "decoder_correction_bound",
+        ),
+    )
     if not 0 <= args.warmup_steps < args.total_timesteps:
         raise ValueError(
             f"--warmup-steps must be in [0, --total-timesteps={args.total_timesteps}), got {args.warmup_steps}: "
@@ -660,7 +690,7 @@ def main(args: Args) -> str:
     """Train; return the run directory. Every check that can fail runs before that directory exists."""
     check_args(args)
     # None without --resume; a checkpoint from before these flags ran with the entropy bonus, the decoders in the actor
-    # loss, and none of --decoder-actor-weight, --decoder-sample, --decoder-residual
+    # loss, and none of --decoder-actor-weight, --decoder-sample, --decoder-residual, --decoder-correction-bound
     checkpoint = resume_checkpoint(
         args,
         load_checkpoint,
@@ -670,6 +700,7 @@ def main(args: Args) -> str:
             ("decoder_actor_weight", 0.0),
             ("decoder_sample", False),
             ("decoder_residual", False),
+            ("decoder_correction_bound", None),
         ),
     )
     device = seed_everything(args)
@@ -680,7 +711,14 @@ def main(args: Args) -> str:
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     policy = Policy(latent, args.hidden_dim).to(device)
     model = LatentActionModel(
-        latent, obs_dim, act_dim, args.model_hidden_dim, args.hidden_dim, args.decoder_std, args.decoder_residual
+        latent,
+        obs_dim,
+        act_dim,
+        args.model_hidden_dim,
+        args.hidden_dim,
+        args.decoder_std,
+        args.decoder_residual,
+        args.decoder_correction_bound,
     ).to(device)
     shared_noise = SharedNoise(episode_seed(args.seed, 2, 0), device)  # stream 2: the agents' common noise
     qf1 = SoftQNetwork(env, args.hidden_dim).to(device)

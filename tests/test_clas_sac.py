@@ -452,6 +452,29 @@ def test_residual_decoders_start_as_the_identity_on_v_i_and_learn_a_correction()
     assert clas_sac.LatentActionModel(large, OBS_DIM, ACT_DIM, 32, 32, residual=True).residual
 
 
+def test_a_bounded_correction_keeps_each_u_i_within_c_of_v_i_before_the_tanh():
+    torch.manual_seed(0)
+    latent = clas_sac.LatentLayout(LAYOUT, "partial", latent_agent_dim=None)
+    bounded = clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, 32, 32, 0.1, residual=True, correction_bound=0.5)
+    free = clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, 32, 32, 0.1, residual=True)
+    obs, v = torch.randn(256, OBS_DIM), torch.rand(256, latent.latent_dim) * 1.8 - 0.9
+    own = torch.atanh(v[:, torch.cat(latent.agent_latent)])  # atanh(v_i): the identity path's pre-tanh value
+    assert torch.allclose(bounded.decode_mean(obs, v), torch.tanh(own), atol=1e-6)  # still the identity at the start
+    for scale, binds in ((1e-3, False), (30.0, True)):  # the decoders' last layers: a small and a large correction
+        for decoder in bounded.decoders:
+            decoder.net[-1].weight.data = scale * torch.randn_like(decoder.net[-1].weight)
+        free.load_state_dict(bounded.state_dict())  # the same networks, one bounded
+        with torch.no_grad():
+            f_bounded, f_free = bounded.decode(obs, v)[0] - own, free.decode(obs, v)[0] - own
+        assert f_bounded.abs().max() <= 0.5 + 1e-6  # |f_i| <= c (up to float rounding), whatever the network says
+        if binds:  # the unbounded correction goes past c; bounded, it reaches close to c
+            assert f_free.abs().max() > 2.0 and f_bounded.abs().max() > 0.45
+        else:  # slope 1 at zero: a small correction passes unchanged
+            assert torch.allclose(f_bounded, f_free, atol=1e-6) and f_free.abs().max() > 1e-3
+    with pytest.raises(ValueError, match="--decoder-correction-bound=0.5 bounds the correction of --decoder-residual"):
+        clas_sac.LatentActionModel(latent, OBS_DIM, ACT_DIM, 32, 32, correction_bound=0.5)
+
+
 def test_the_decoder_flags_run_and_reject_bad_values(tmp_path):
     for flags in (dict(decoder_sample=True), dict(decoder_actor_weight=1.0)):
         run_dir = clas_sac.main(tiny_args(tmp_path, **flags))
@@ -467,7 +490,22 @@ def test_the_decoder_flags_run_and_reject_bad_values(tmp_path):
     with torch.no_grad():
         v, u = clas_sac.act(policy, model, obs, deterministic=True)
         assert not torch.allclose(clas_sac.act(*clas_sac.acting_modules(plain, env), obs, deterministic=True)[1], u)
+    # --decoder-correction-bound: read back from the checkpoint, and it changes the action
+    run_dir = clas_sac.main(
+        tiny_args(tmp_path, decoder_residual=True, decoder_correction_bound=0.01, latent_agent_dim=None, save_model=True)
+    )
+    bounded = clas_sac.load_checkpoint(os.path.join(run_dir, "checkpoints", "step_120.pt"))
+    policy, model = clas_sac.acting_modules(bounded, env)
+    assert model.correction_bound == 0.01
+    free = dict(bounded, args=dict(bounded["args"], decoder_correction_bound=None))
+    with torch.no_grad():
+        v, u = clas_sac.act(policy, model, obs, deterministic=True)
+        assert not torch.allclose(clas_sac.act(*clas_sac.acting_modules(free, env), obs, deterministic=True)[1], u)
     env.close()
+    with pytest.raises(ValueError, match="--decoder-correction-bound must be positive, got 0.0"):
+        clas_sac.main(tiny_args(tmp_path, decoder_residual=True, decoder_correction_bound=0.0, latent_agent_dim=None))
+    with pytest.raises(ValueError, match="bounds the correction of --decoder-residual"):
+        clas_sac.main(tiny_args(tmp_path, decoder_correction_bound=1.0))
     with pytest.raises(ValueError, match=r"got v_i sizes \[1, 1\] for u_i sizes \[2, 2\]"):  # the toy task: 2 actions an arm
         clas_sac.main(tiny_args(tmp_path, decoder_residual=True, latent_agent_dim=1))
     with pytest.raises(ValueError, match="got v_i sizes None"):
