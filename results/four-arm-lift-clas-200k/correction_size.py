@@ -6,8 +6,9 @@ actions v sampled from that checkpoint's policies as in training, and the decode
 m_i = atanh(v_i) + f_i(o_i, o_c, v_i, v_c). Columns: the RMS of the correction f_i; the mean |u_i - v_i|; the fraction
 of states where the map atanh(v_i) -> m_i folds (Jacobian determinant <= 0); the median smallest singular value of
 that Jacobian and the median norm of dm_i / d atanh(v_c); the fractions of v_i and of u_i entries within 0.01 of +-1.
+With a REFERENCE agent (any evaluate.py checkpoint), the same fraction for its mean action on the same states.
 
-    PYTHONPATH=. python results/four-arm-lift-clas-200k/correction_size.py RUN_DIR > OUT.txt
+    PYTHONPATH=. python results/four-arm-lift-clas-200k/correction_size.py RUN_DIR [REFERENCE] > OUT.txt
 """
 
 import glob
@@ -28,13 +29,18 @@ def step_of(path):
     return int(os.path.basename(path)[len("step_") : -len(".pt")])
 
 
-def main(run_dir, states=1024, last=20_000):
+def main(run_dir, reference=None, states=1024, last=20_000):
     paths = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "step_*.pt")), key=step_of)
     final = torch.load(paths[-1], weights_only=False)
     env = evaluate.make_env(final["env_id"])
     buffer, pos = final["buffer"], int(final["buffer"]["pos"])
     obs = torch.as_tensor(np.asarray(buffer["observations"][pos - last : pos]).reshape(last, -1), dtype=torch.float32)
     obs = obs[torch.randperm(last, generator=torch.Generator().manual_seed(0))[:states]]
+    if reference is not None:
+        module, checkpoint = evaluate.load(reference)
+        act = module.deterministic_policy(checkpoint, env)
+        actions = np.stack([act(o)[0] for o in obs.numpy()])  # every script's policy: obs -> (action, latent or None)
+        print(f"{reference}: mean action entries within 0.01 of +-1 on these states {(np.abs(actions) > 0.99).mean():.3f}")
     print(
         "step | RMS f_i | mean abs(u_i - v_i) | folded | min singular value | norm dm_i/dz_c | v_i saturated | u_i saturated"
     )
@@ -68,4 +74,4 @@ def main(run_dir, states=1024, last=20_000):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(*sys.argv[1:])
