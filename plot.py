@@ -219,8 +219,9 @@ def load_csv_runs(runs_dir, key):
 
 
 def export_csv(runs, template):
-    """Write each run's evaluation curve to `template` filled with its task, algo and seed; returns the paths."""
-    paths = []
+    """Write each run's evaluation curve to `template` filled with its task, algo and seed; returns the paths.
+    Nothing is written if two runs would fill in the same path (a template without {task}, {algo} or {seed})."""
+    files = {}  # path -> (run, CSV text), all of them before anything is written
     for run in runs:
         scalars = read_scalars(run.path)
         if "eval/episodic_return" not in scalars:
@@ -234,9 +235,15 @@ def export_csv(runs, template):
         for step, value in zip(steps.tolist(), returns.tolist()):
             writer.writerow([step, f"{value:.6g}", "" if step not in success else f"{success[step]:.6g}"])
         path = template.format(task=run.task, algo=run.algo, seed=run.seed)
-        atomic_write(path, buffer.getvalue())
-        paths.append(path)
-    return paths
+        if path in files:
+            raise SystemExit(
+                f"plot.py: --export-csv {template!r} gives two runs one path, {path}: {files[path][0].path} and "
+                f"{run.path}; name each run's file with {{task}}, {{algo}} and {{seed}}"
+            )
+        files[path] = (run, buffer.getvalue())
+    for path, (_, text) in files.items():
+        atomic_write(path, text)
+    return list(files)
 
 
 def load_reference(path, columns):

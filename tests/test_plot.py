@@ -265,6 +265,13 @@ def test_export_csv_writes_each_runs_curve_and_the_csvs_redraw_the_same_summary(
     assert read(tmp_path / "results" / "dual-arm-lift" / "sac_single_seed9.csv") == (
         "step,episodic_return,success_rate\n0,1.5,\n10,2.5,0.2\n"
     )
+    # a template without {seed}: every seed's run would fill in one path; refused, nothing written
+    no_seed = str(tmp_path / "clash" / "{task}_{algo}.csv")
+    with pytest.raises(
+        SystemExit, match=r"one path, .*dual-arm-lift_clas_sac\.csv: .*__clas_sac__1__.* and .*__clas_sac__2__"
+    ):
+        plot.main(plot.Args(grid_dir, export_csv=no_seed, include_incomplete=True))
+    assert not os.path.exists(tmp_path / "clash")
     os.remove(tmp_path / "results" / "dual-arm-lift" / "sac_single_seed9.csv")
     from_csv = plot.main(plot.Args(str(tmp_path / "results"), out=str(tmp_path / "from_csv")))
     from_events = plot.main(plot.Args(grid_dir, out=str(tmp_path / "from_events")))
