@@ -51,19 +51,19 @@ def main(run_dir, reference=None, states=1024, last=20_000):
             torch.manual_seed(1)
             v = policy.get_action(obs)[0]  # the policies' samples, as training executes them
             mean = model.decode(obs, v)[0]
-        f = mean - torch.atanh(v[:, own].clamp(-1 + EPS, 1 - EPS))
-        u = torch.tanh(mean)
+        z = torch.atanh(v.clamp(-1 + EPS, 1 - EPS))  # the whole latent in pre-tanh units
+        f, u = mean - z[:, own], torch.tanh(mean)
 
         def pre_tanh(o, z):  # the decoders' pre-tanh mean as a function of the whole latent in pre-tanh units
             return model.decode(o[None], torch.tanh(z)[None])[0][0]
 
-        jacobian = vmap(jacrev(pre_tanh, argnums=1))(obs, torch.atanh(v.clamp(-1 + EPS, 1 - EPS)))  # (states, u, v)
+        jacobian = vmap(jacrev(pre_tanh, argnums=1))(obs, z)  # (states, u, v)
         dets, singular, shared = [], [], []
-        for act, v_i in zip(latent.act_slices, latent.agent_latent):
-            own_block = jacobian[:, act][:, :, v_i]
+        for u_i, v_i in zip(latent.act_slices, latent.agent_latent):
+            own_block = jacobian[:, u_i][:, :, v_i]
             dets.append(torch.linalg.det(own_block))
             singular.append(torch.linalg.svdvals(own_block)[:, -1])
-            shared.append(torch.linalg.matrix_norm(jacobian[:, act][:, :, latent.shared_latent]))
+            shared.append(torch.linalg.matrix_norm(jacobian[:, u_i][:, :, latent.shared_latent]))
         dets, singular, shared = torch.cat(dets), torch.cat(singular), torch.cat(shared)
         print(
             f"{step_of(path)} | {f.pow(2).mean().sqrt():.3f} | {(u - v[:, own]).abs().mean():.3f} | "
