@@ -4,8 +4,9 @@ A one-off reading for results/four-arm-lift-clas-controls/RULE.md (A8's screen 2
 (saved with its buffer): 1,024 states of its buffer's last 20k transitions, a latent action v drawn from the
 checkpoint's policies as in training, and the executed action u = decode_mean(o, v). Then the mean |u' - u| over the
 action entries, for u' decoded with (a) v_c drawn again from pi_c, the v_i held; (b) the v_i drawn again, v_c held;
-(c) v_c zeroed (what `evaluate.py --mask` executes). If (a) and (c) are near 0, the decoders ignore v_c: the pot's
-pose (o_c) reaches the arms' actions only through the decoders' own input, never through pi_c.
+(c) v_c zeroed (as `evaluate.py --mask` zeroes it, there on the mean latent action). If (a) and (c) are near 0, the
+decoders ignore v_c: the pot's pose (o_c) reaches the arms' actions only through the decoders' own input, never
+through pi_c.
 
     PYTHONPATH=. python results/dual-arm-lift-clas-controls/vc_reach.py CHECKPOINT... > OUT.txt
 """
