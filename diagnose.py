@@ -146,10 +146,12 @@ class Fitted(nn.Module):
         return action[0].numpy(), out[0].numpy()
 
 
-def fit(net, train, valid, epochs, batch_size=256, lr=1e-3, seed=0):
-    """Adam on the mean squared action error over `train` = (obs, actions); returns the net at its best epoch on `valid`
-    and that validation error (per action entry)."""
+def fit(make_net, train, valid, epochs, batch_size=256, lr=1e-3, seed=0):
+    """Adam on the mean squared action error over `train` = (obs, actions); returns the net `make_net()` builds, at its
+    best epoch on `valid`, and that validation error (per action entry). `seed` sets the initial weights as well as the
+    batches: torch seeds its global generator afresh in every process, so a net built before it would not repeat."""
     torch.manual_seed(seed)
+    net = make_net()
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     best, best_state = float("inf"), None
     for _ in range(epochs):
@@ -218,15 +220,15 @@ def main(args: Args):
         replay("projection", lambda: Projection(model, reference, args, generator), reference, env, replay_seeds, progress)
     )
     latent, layout = model.latent, env.unwrapped.layout
-    through = Fitted(latent.policy_obs, latent.policy_sizes, args.hidden_dim, model.decode_mean)
-    through, error = fit(through, train, valid, args.fit_epochs)
+    make_through = lambda: Fitted(latent.policy_obs, latent.policy_sizes, args.hidden_dim, model.decode_mean)  # noqa: E731
+    through, error = fit(make_through, train, valid, args.fit_epochs)
     rows.append(replay("fit_decoders", lambda: through.policy, reference, env, replay_seeds, progress, error))
     if len(latent.policy_obs) > 1:  # partial observability: u_i from o_i
         inputs = [torch.arange(a.obs.start, a.obs.stop) for a in layout.agents]
         sizes = [a.act.stop - a.act.start for a in layout.agents]
     else:
         inputs, sizes = latent.policy_obs, [train[1].shape[1]]
-    clone, error = fit(Fitted(inputs, sizes, args.hidden_dim), train, valid, args.fit_epochs)
+    clone, error = fit(lambda: Fitted(inputs, sizes, args.hidden_dim), train, valid, args.fit_epochs)
     rows.append(replay("clone", lambda: clone.policy, reference, env, replay_seeds, progress, error))
     progress.close()
     os.makedirs(args.out, exist_ok=True)

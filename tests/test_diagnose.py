@@ -39,6 +39,14 @@ def test_a_clas_agent_diagnosed_against_itself_projects_onto_its_own_actions(tmp
     assert (tmp_path / "diagnosis.csv").exists() and "| projection |" in (tmp_path / "diagnosis.md").read_text()
 
 
+def test_the_diagnosis_repeats_whatever_state_the_global_generator_is_in(tmp_path):
+    # torch seeds its global generator afresh in each process: the fits must not draw their first weights from it
+    args = diagnose.Args(CLAS, SINGLE, episodes=1, fit_episodes=1, max_episode_steps=15, fit_epochs=3, out=str(tmp_path))
+    first = diagnose.main(args)
+    torch.manual_seed(12345)
+    assert diagnose.main(args) == first
+
+
 def test_the_first_checkpoint_must_be_clas():
     with pytest.raises(ValueError, match="is a sac_single checkpoint: the first argument must be a clas_sac one"):
         diagnose.main(diagnose.Args(SINGLE, CLAS, max_episode_steps=5))
