@@ -59,6 +59,8 @@ class Args:
     """the projection leaves its warm start for the multi-start optimum only where that error is this much lower"""
     hidden_dim: int = 128
     """units in each of the two hidden layers of the fitted networks"""
+    fit_seed: int = 0
+    """seed of the fits' initial weights and batch order (a fit is one draw of them: vary it to see the spread)"""
     fit_epochs: int = 300
     """most passes over the fit data (Adam 1e-3, batch 256); the epoch with the lowest early-stopping error is kept"""
     max_episode_steps: int | None = None
@@ -221,14 +223,14 @@ def main(args: Args):
     )
     latent, layout = model.latent, env.unwrapped.layout
     make_through = lambda: Fitted(latent.policy_obs, latent.policy_sizes, args.hidden_dim, model.decode_mean)  # noqa: E731
-    through, error = fit(make_through, train, valid, args.fit_epochs)
+    through, error = fit(make_through, train, valid, args.fit_epochs, seed=args.fit_seed)
     rows.append(replay("fit_decoders", lambda: through.policy, reference, env, replay_seeds, progress, error))
     if len(latent.policy_obs) > 1:  # partial observability: u_i from o_i
         inputs = [torch.arange(a.obs.start, a.obs.stop) for a in layout.agents]
         sizes = [a.act.stop - a.act.start for a in layout.agents]
     else:
         inputs, sizes = latent.policy_obs, [train[1].shape[1]]
-    clone, error = fit(lambda: Fitted(inputs, sizes, args.hidden_dim), train, valid, args.fit_epochs)
+    clone, error = fit(lambda: Fitted(inputs, sizes, args.hidden_dim), train, valid, args.fit_epochs, seed=args.fit_seed)
     rows.append(replay("clone", lambda: clone.policy, reference, env, replay_seeds, progress, error))
     progress.close()
     os.makedirs(args.out, exist_ok=True)
