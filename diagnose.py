@@ -194,20 +194,19 @@ def replay(name, make_policy, reference, env, seeds, progress, fit_error=float("
     }
 
 
-def main(args: Args):
-    torch.set_num_threads(args.torch_threads)
+def setup(args: Args, progress):
+    """The task's env, the CLAS checkpoint's frozen decoders, the reference's mean-action policy, the fit data (train,
+    valid: observations and the reference's actions on its own episodes) and the replayed episodes' reset seeds."""
     module, checkpoint = evaluate.load(args.clas)
     if module is not clas_sac:
         raise ValueError(f"{args.clas!r} is a {module.__name__} checkpoint: the first argument must be a clas_sac one")
-    env_id = checkpoint["env_id"]
-    ref_module, ref_checkpoint = evaluate.load(args.reference, env_id)  # ValueError if it is for another task
-    env = evaluate.make_env(env_id, args.max_episode_steps)
+    ref_module, ref_checkpoint = evaluate.load(args.reference, checkpoint["env_id"])  # ValueError if another task's
+    env = evaluate.make_env(checkpoint["env_id"], args.max_episode_steps)
     _, model = clas_sac.acting_modules(checkpoint, env)  # the decoders; CLAS's own policies play no part
     model.requires_grad_(False)  # frozen decoders: the projection and the fit move v, never the decoders
     reference = ref_module.deterministic_policy(ref_checkpoint, env)
     seeds = [episode_seed(args.seed, DIAGNOSIS_STREAM, k) for k in range(args.fit_episodes + 1 + args.episodes)]
     fit_seeds, valid_seed, replay_seeds = seeds[: args.fit_episodes], seeds[args.fit_episodes], seeds[args.fit_episodes + 1 :]
-    progress = tqdm(total=len(seeds) + 4 * args.episodes, desc="diagnose", dynamic_ncols=True)
 
     def data(seeds):  # the reference's own episodes: observations and its mean actions
         traces = [evaluate.run_episode(reference, env, seed) for seed in seeds]
@@ -215,26 +214,39 @@ def main(args: Args):
         as_tensor = lambda key: torch.as_tensor(np.concatenate([t[key] for t in traces]), dtype=torch.float32)  # noqa: E731
         return as_tensor("obs"), as_tensor("action")
 
-    train, valid = data(fit_seeds), data([valid_seed])
+    return env, model, reference, data(fit_seeds), data([valid_seed]), replay_seeds
+
+
+def fitted_networks(model, env, hidden_dim):
+    """Builders of the fitted rows' networks: latent policies with CLAS's inputs (v_i from o_i, v_c from o_c) through
+    the frozen decoders, and the same networks in action space (under partial observability u_i from o_i)."""
+    latent, layout = model.latent, env.unwrapped.layout
+    if len(latent.policy_obs) > 1:
+        inputs = [torch.arange(a.obs.start, a.obs.stop) for a in layout.agents]
+        sizes = [a.act.stop - a.act.start for a in layout.agents]
+    else:
+        inputs, sizes = latent.policy_obs, [env.action_space.shape[0]]
+    return {
+        "fit_decoders": lambda: Fitted(latent.policy_obs, latent.policy_sizes, hidden_dim, model.decode_mean),
+        "clone": lambda: Fitted(inputs, sizes, hidden_dim),
+    }
+
+
+def main(args: Args):
+    torch.set_num_threads(args.torch_threads)
+    progress = tqdm(total=args.fit_episodes + 1 + 5 * args.episodes, desc="diagnose", dynamic_ncols=True)
+    env, model, reference, train, valid, replay_seeds = setup(args, progress)
     rows = [replay("reference", lambda: reference, reference, env, replay_seeds, progress)]
     generator = torch.Generator().manual_seed(args.seed)  # the projection's random starts
     rows.append(
         replay("projection", lambda: Projection(model, reference, args, generator), reference, env, replay_seeds, progress)
     )
-    latent, layout = model.latent, env.unwrapped.layout
-    make_through = lambda: Fitted(latent.policy_obs, latent.policy_sizes, args.hidden_dim, model.decode_mean)  # noqa: E731
-    through, error = fit(make_through, train, valid, args.fit_epochs, seed=args.fit_seed)
-    rows.append(replay("fit_decoders", lambda: through.policy, reference, env, replay_seeds, progress, error))
-    if len(latent.policy_obs) > 1:  # partial observability: u_i from o_i
-        inputs = [torch.arange(a.obs.start, a.obs.stop) for a in layout.agents]
-        sizes = [a.act.stop - a.act.start for a in layout.agents]
-    else:
-        inputs, sizes = latent.policy_obs, [train[1].shape[1]]
-    clone, error = fit(lambda: Fitted(inputs, sizes, args.hidden_dim), train, valid, args.fit_epochs, seed=args.fit_seed)
-    rows.append(replay("clone", lambda: clone.policy, reference, env, replay_seeds, progress, error))
+    for name, make_net in fitted_networks(model, env, args.hidden_dim).items():
+        net, error = fit(make_net, train, valid, args.fit_epochs, seed=args.fit_seed)
+        rows.append(replay(name, lambda: net.policy, reference, env, replay_seeds, progress, error))
     progress.close()
     os.makedirs(args.out, exist_ok=True)
-    label = f"{os.path.basename(args.clas)} against {os.path.basename(args.reference)}, {env_id}"
+    label = f"{os.path.basename(args.clas)} against {os.path.basename(args.reference)}, {env.spec.id}"
     evaluate.write_table(os.path.join(args.out, "diagnosis"), [{"decoders": label, **row} for row in rows])
     return rows
 
